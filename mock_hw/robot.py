@@ -1,0 +1,111 @@
+"""A simulated Khepera III: differential-drive kinematics, quantised encoders, range sensors.
+
+The robot lives in a :class:`mock_hw.world.World`.  Wheel speeds are commanded; each call
+to :meth:`SimulatedRobot.advance` integrates them over ``dt_s`` with wheel-slip noise and an
+additive pose disturbance, and accumulates the true wheel travel into integer encoder
+counts.  Range readings are ray casts from the sensor mounting poses plus Gaussian noise,
+``nan`` when nothing is within [min_range, max_range].
+
+Not modelled: wheel acceleration limits, motor PID dynamics, ultrasound beam width and
+specular reflections, cross-talk between sensors.  All randomness comes from the
+``numpy.random.Generator`` passed in.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from mock_hw.world import MotionNoise, RangeSensorModel, World
+from slam_core import khepera3
+from slam_core.geometry import wrap_angle
+
+
+@dataclass
+class SimulatedRobot:
+    world: World
+    pose: np.ndarray
+    """True pose ``[x1_m, x2_m, theta_rad]`` in the world frame."""
+    rng: np.random.Generator
+    wheelbase_m: float = khepera3.WHEELBASE_M
+    metres_per_count: float = khepera3.METRES_PER_COUNT
+    sensor_poses: tuple[tuple[float, float, float], ...] = khepera3.ULTRASOUND_POSES
+    motion_noise: MotionNoise | None = None
+    range_sensor: RangeSensorModel | None = None
+    wheel_travel_m: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    """True cumulative travel of the [left, right] wheels."""
+    wheel_speed_mps: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    """Commanded [left, right] wheel speeds."""
+    encoder_offset_counts: np.ndarray = field(default_factory=lambda: np.zeros(2, np.int64))
+
+    def __post_init__(self) -> None:
+        self.pose = np.asarray(self.pose, float).copy()
+        if self.motion_noise is None:
+            self.motion_noise = self.world.motion_noise
+        if self.range_sensor is None:
+            self.range_sensor = self.world.range_sensor
+
+    # ------------------------------------------------------------------ motion
+    def set_wheel_speeds(self, left_mps: float, right_mps: float) -> None:
+        self.wheel_speed_mps[:] = (left_mps, right_mps)
+
+    def set_velocity(self, v_mps: float, omega_radps: float) -> None:
+        half = 0.5 * omega_radps * self.wheelbase_m
+        self.set_wheel_speeds(v_mps - half, v_mps + half)
+
+    def advance(self, dt_s: float) -> None:
+        """Integrate the commanded wheel speeds over ``dt_s`` (true motion, with noise)."""
+        noise = self.motion_noise
+        travel = self.wheel_speed_mps * dt_s
+        travel = travel * (1.0 + noise.wheel_slip_std * self.rng.standard_normal(2))
+        self.wheel_travel_m += travel
+        ds = 0.5 * (travel[0] + travel[1])
+        dth = (travel[1] - travel[0]) / self.wheelbase_m
+        mid = self.pose[2] + 0.5 * dth
+        scale = math.sqrt(max(dt_s, 0.0))
+        self.pose[0] += ds * math.cos(mid) + noise.position_std_m * scale * self.rng.standard_normal()
+        self.pose[1] += ds * math.sin(mid) + noise.position_std_m * scale * self.rng.standard_normal()
+        self.pose[2] = wrap_angle(
+            self.pose[2] + dth + noise.heading_std_rad * scale * self.rng.standard_normal()
+        )
+
+    def encoder_counts(self) -> np.ndarray:
+        """Signed encoder counters [left, right] (quantised true wheel travel)."""
+        counts = np.floor(self.wheel_travel_m / self.metres_per_count).astype(np.int64)
+        return counts - self.encoder_offset_counts
+
+    def set_encoder_counts(self, left: int, right: int) -> None:
+        raw = np.floor(self.wheel_travel_m / self.metres_per_count).astype(np.int64)
+        self.encoder_offset_counts = raw - np.array([left, right], np.int64)
+
+    # ------------------------------------------------------------------ sensing
+    def sensor_origin(self, index: int) -> tuple[np.ndarray, float]:
+        """World position and heading of range sensor ``index`` (0-based)."""
+        sx, sy, beta = self.sensor_poses[index]
+        c, s = math.cos(self.pose[2]), math.sin(self.pose[2])
+        origin = np.array([self.pose[0] + c * sx - s * sy, self.pose[1] + s * sx + c * sy])
+        return origin, self.pose[2] + beta
+
+    def echoes(self, index: int, max_echoes: int = 3) -> np.ndarray:
+        """Noisy distances (m) of up to ``max_echoes`` surfaces in range, nearest first."""
+        origin, angle = self.sensor_origin(index)
+        model = self.range_sensor
+        hits = self.world.ray_hits(origin, angle)
+        noisy = hits + model.noise_std_m * self.rng.standard_normal(len(hits))
+        noisy = noisy[(noisy >= model.min_range_m) & (noisy <= model.max_range_m)]
+        return np.sort(noisy)[:max_echoes]
+
+    def ranges(self) -> np.ndarray:
+        """One reading per range sensor (first echo), ``nan`` for no return; shape (n_s,)."""
+        out = np.full(len(self.sensor_poses), np.nan)
+        model = self.range_sensor
+        for i in range(len(self.sensor_poses)):
+            origin, angle = self.sensor_origin(i)
+            t = self.world.first_hit(origin, angle)
+            if math.isfinite(t):
+                z = t + model.noise_std_m * self.rng.standard_normal()
+                if model.min_range_m <= z <= model.max_range_m:
+                    out[i] = z
+        return out

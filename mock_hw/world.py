@@ -1,0 +1,365 @@
+"""Simulated 2-D world: boundaries, robots' true start poses and control schedules.
+
+A world is a TOML file (format in ``docs/world-format.md``).  Boundaries are straight
+segments, polylines and circular arcs; they are stored as two flat arrays so that ray casts
+and distance queries are vectorised over all primitives:
+
+* ``segments``: shape (M, 4), rows ``[ax, ay, bx, by]`` in metres;
+* ``arcs``: shape (A, 5), rows ``[cx, cy, radius, start_rad, span_rad]``, counter-clockwise
+  from ``start_rad`` over ``span_rad`` in (0, 2*pi].
+
+Pure geometry: no noise here (see :mod:`mock_hw.robot` for sensors and motion).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from slam_core.errors import InputFileError
+
+TWO_PI = 2.0 * math.pi
+
+
+class WorldError(InputFileError):
+    """A world file is malformed.  The message names the file, the key and the problem."""
+
+
+@dataclass(frozen=True)
+class MotionNoise:
+    """True-motion noise of the simulated robot (what the filter must model)."""
+
+    wheel_slip_std: float = 0.005
+    """Std of the relative wheel-travel error per step (0.005 = 0.5 %)."""
+    position_std_m: float = 0.001
+    """Std of the additive position disturbance per step, per axis."""
+    heading_std_rad: float = math.radians(0.01)
+    """Std of the additive heading disturbance per step (paper: 0.01 deg)."""
+
+
+@dataclass(frozen=True)
+class RangeSensorModel:
+    """Ultrasound range sensor: Gaussian noise, min/max range (Khepera III: 0.20-4.0 m)."""
+
+    noise_std_m: float = 0.02
+    min_range_m: float = 0.20
+    max_range_m: float = 4.0
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """One robot of the world: its true start pose and its control schedule."""
+
+    robot_id: str
+    start_pose: np.ndarray
+    """True start pose ``[x1_m, x2_m, theta_rad]`` in the world frame."""
+    schedule: np.ndarray
+    """Shape (steps, 2): commanded ``[v_mps, omega_radps]`` per step."""
+
+
+@dataclass(frozen=True)
+class World:
+    name: str
+    period_s: float
+    segments: np.ndarray
+    arcs: np.ndarray
+    robots: tuple[RobotSpec, ...] = ()
+    range_sensor: RangeSensorModel = field(default_factory=RangeSensorModel)
+    motion_noise: MotionNoise = field(default_factory=MotionNoise)
+    detection_range_m: float = 1.5
+    source: str = "<memory>"
+
+    @property
+    def steps(self) -> int:
+        return max((len(r.schedule) for r in self.robots), default=0)
+
+    def robot(self, robot_id: str) -> RobotSpec:
+        for spec in self.robots:
+            if spec.robot_id == robot_id:
+                return spec
+        known = ", ".join(r.robot_id for r in self.robots) or "none"
+        raise WorldError(f"{self.source}: robots: no robot {robot_id!r} (known: {known})")
+
+    # ------------------------------------------------------------------ ray casting
+    def ray_hits(self, origin: np.ndarray, angle_rad: float) -> np.ndarray:
+        """All distances ``t > 0`` at which the ray from ``origin`` meets a boundary, sorted."""
+        ox, oy = float(origin[0]), float(origin[1])
+        dx, dy = math.cos(angle_rad), math.sin(angle_rad)
+        hits = []
+        seg = self.segments
+        if len(seg):
+            ex, ey = seg[:, 2] - seg[:, 0], seg[:, 3] - seg[:, 1]
+            px, py = seg[:, 0] - ox, seg[:, 1] - oy
+            denom = dx * ey - dy * ex
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t = (px * ey - py * ex) / denom
+                s = (px * dy - py * dx) / denom
+            ok = (np.abs(denom) > 1e-12) & (t > 1e-9) & (s >= 0.0) & (s <= 1.0)
+            hits.append(t[ok])
+        arcs = self.arcs
+        if len(arcs):
+            cx, cy, r = arcs[:, 0] - ox, arcs[:, 1] - oy, arcs[:, 2]
+            b = dx * cx + dy * cy
+            disc = b * b - (cx * cx + cy * cy - r * r)
+            ok = disc >= 0.0
+            root = np.sqrt(np.where(ok, disc, 0.0))
+            for t in (b - root, b + root):
+                hx, hy = t * dx - cx, t * dy - cy
+                rel = (np.arctan2(hy, hx) - arcs[:, 3]) % TWO_PI
+                on_arc = ok & (t > 1e-9) & (rel <= arcs[:, 4] + 1e-12)
+                hits.append(t[on_arc])
+        if not hits:
+            return np.empty(0)
+        return np.sort(np.concatenate(hits))
+
+    def first_hit(self, origin: np.ndarray, angle_rad: float) -> float:
+        """Distance to the first boundary along the ray, ``inf`` when there is none."""
+        hits = self.ray_hits(origin, angle_rad)
+        return float(hits[0]) if len(hits) else math.inf
+
+    def line_of_sight(self, a: np.ndarray, b: np.ndarray) -> bool:
+        """True when no boundary crosses the open segment from ``a`` to ``b``."""
+        delta = np.asarray(b, float)[:2] - np.asarray(a, float)[:2]
+        dist = float(np.hypot(*delta))
+        if dist == 0.0:
+            return True
+        return self.first_hit(a, math.atan2(delta[1], delta[0])) >= dist
+
+    # ------------------------------------------------------------------ distances
+    def distance_to_boundary(self, points: np.ndarray) -> np.ndarray:
+        """Distance from each point (N, 2) to the nearest boundary, shape (N,)."""
+        pts = np.asarray(points, float).reshape(-1, 2)
+        best = np.full(len(pts), np.inf)
+        seg = self.segments
+        if len(seg):
+            a, e = seg[None, :, :2], (seg[:, 2:] - seg[:, :2])[None]
+            rel = pts[:, None, :] - a
+            len2 = np.maximum(np.sum(e * e, axis=2), 1e-18)
+            s = np.clip(np.sum(rel * e, axis=2) / len2, 0.0, 1.0)
+            d = np.hypot(*(rel - s[..., None] * e).transpose(2, 0, 1))
+            best = np.minimum(best, d.min(axis=1))
+        arcs = self.arcs
+        if len(arcs):
+            rel = pts[:, None, :] - arcs[None, :, :2]
+            rad = np.hypot(rel[..., 0], rel[..., 1])
+            ang = (np.arctan2(rel[..., 1], rel[..., 0]) - arcs[None, :, 3]) % TWO_PI
+            inside = ang <= arcs[None, :, 4]
+            d_arc = np.abs(rad - arcs[None, :, 2])
+            ends = []
+            for theta in (arcs[:, 3], arcs[:, 3] + arcs[:, 4]):
+                end = arcs[:, :2] + arcs[:, 2:3] * np.stack([np.cos(theta), np.sin(theta)], 1)
+                ends.append(np.hypot(*(pts[:, None, :] - end[None]).transpose(2, 0, 1)))
+            d = np.where(inside, d_arc, np.minimum(ends[0], ends[1]))
+            best = np.minimum(best, d.min(axis=1))
+        return best
+
+    def sample_boundary(self, spacing_m: float = 0.01) -> list[np.ndarray]:
+        """Polylines (each (K, 2)) tracing every boundary primitive, for plots."""
+        lines = [seg.reshape(2, 2) for seg in self.segments]
+        for cx, cy, r, start, span in self.arcs:
+            n = max(2, int(math.ceil(r * span / spacing_m)) + 1)
+            theta = start + np.linspace(0.0, span, n)
+            lines.append(np.stack([cx + r * np.cos(theta), cy + r * np.sin(theta)], 1))
+        return lines
+
+
+# ---------------------------------------------------------------------- loading
+def default_world_path() -> Path:
+    """The packaged paper arena."""
+    return Path(str(resources.files("mock_hw") / "worlds" / "paper.toml"))
+
+
+def resolve_world(name_or_path: str | Path | None) -> Path:
+    """``None`` or a packaged world name (``paper``) or a file path."""
+    if name_or_path is None:
+        return default_world_path()
+    text = str(name_or_path)
+    packaged = Path(str(resources.files("mock_hw") / "worlds" / f"{text}.toml"))
+    if not text.endswith(".toml") and packaged.is_file():
+        return packaged
+    return Path(text)
+
+
+def load_world(name_or_path: str | Path | None = None) -> World:
+    """Load a world TOML file (or a packaged world by name); raises :class:`WorldError`."""
+    path = resolve_world(name_or_path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as err:
+        raise WorldError(f"{path}: cannot read world file: {err.strerror or err}") from err
+    return parse_world(text, source=str(path))
+
+
+def parse_world(text: str, source: str = "<string>") -> World:
+    try:
+        doc = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as err:
+        raise WorldError(f"{source}: not valid TOML: {err}") from err
+    return _World(doc, source).build()
+
+
+class _World:
+    """Validating reader: every problem becomes one WorldError naming file and key."""
+
+    def __init__(self, doc: dict[str, Any], source: str) -> None:
+        self.doc, self.source = doc, source
+
+    def fail(self, key: str, problem: str) -> WorldError:
+        return WorldError(f"{self.source}: {key}: {problem}")
+
+    def number(self, table: dict, key: str, where: str, default: float | None = None,
+               positive: bool = False, nonneg: bool = False) -> float:
+        if key not in table:
+            if default is None:
+                raise self.fail(f"{where}{key}", "missing")
+            return default
+        val = table[key]
+        if isinstance(val, bool) or not isinstance(val, int | float) or not math.isfinite(val):
+            raise self.fail(f"{where}{key}", f"expected a finite number, got {val!r}")
+        if positive and val <= 0:
+            raise self.fail(f"{where}{key}", f"must be > 0, got {val}")
+        if nonneg and val < 0:
+            raise self.fail(f"{where}{key}", f"must be >= 0, got {val}")
+        return float(val)
+
+    def point(self, val: Any, key: str, size: int = 2) -> list[float]:
+        if (not isinstance(val, list) or len(val) != size
+                or not all(isinstance(v, int | float) and not isinstance(v, bool)
+                           and math.isfinite(v) for v in val)):
+            raise self.fail(key, f"expected a list of {size} finite numbers, got {val!r}")
+        return [float(v) for v in val]
+
+    def check_keys(self, table: dict, allowed: set[str], where: str) -> None:
+        extra = sorted(set(table) - allowed)
+        if extra:
+            raise self.fail(f"{where}{extra[0]}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
+
+    def build(self) -> World:
+        doc = self.doc
+        self.check_keys(doc, {"name", "period_s", "boundaries", "robots", "range_sensor",
+                              "motion_noise", "detection_range_m"}, "")
+        name = doc.get("name", Path(self.source).stem)
+        if not isinstance(name, str):
+            raise self.fail("name", "expected a string")
+        period = self.number(doc, "period_s", "", default=1.0, positive=True)
+        segments, arcs = self.boundaries(doc.get("boundaries"))
+        rs = doc.get("range_sensor", {})
+        if not isinstance(rs, dict):
+            raise self.fail("range_sensor", "expected a table")
+        self.check_keys(rs, {"noise_std_m", "min_range_m", "max_range_m"}, "range_sensor.")
+        d = RangeSensorModel()
+        sensor = RangeSensorModel(
+            noise_std_m=self.number(rs, "noise_std_m", "range_sensor.", d.noise_std_m, nonneg=True),
+            min_range_m=self.number(rs, "min_range_m", "range_sensor.", d.min_range_m, nonneg=True),
+            max_range_m=self.number(rs, "max_range_m", "range_sensor.", d.max_range_m, positive=True),
+        )
+        if sensor.max_range_m <= sensor.min_range_m:
+            raise self.fail("range_sensor.max_range_m", "must exceed min_range_m")
+        mn = doc.get("motion_noise", {})
+        if not isinstance(mn, dict):
+            raise self.fail("motion_noise", "expected a table")
+        self.check_keys(mn, {"wheel_slip_std", "position_std_m", "heading_std_deg"}, "motion_noise.")
+        m = MotionNoise()
+        motion = MotionNoise(
+            wheel_slip_std=self.number(mn, "wheel_slip_std", "motion_noise.", m.wheel_slip_std,
+                                       nonneg=True),
+            position_std_m=self.number(mn, "position_std_m", "motion_noise.", m.position_std_m,
+                                       nonneg=True),
+            heading_std_rad=math.radians(self.number(
+                mn, "heading_std_deg", "motion_noise.", math.degrees(m.heading_std_rad),
+                nonneg=True)),
+        )
+        robots = self.robots(doc.get("robots", []))
+        return World(name=name, period_s=period, segments=segments, arcs=arcs, robots=robots,
+                     range_sensor=sensor, motion_noise=motion,
+                     detection_range_m=self.number(doc, "detection_range_m", "", 1.5,
+                                                   positive=True),
+                     source=self.source)
+
+    def boundaries(self, items: Any) -> tuple[np.ndarray, np.ndarray]:
+        if not isinstance(items, list) or not items:
+            raise self.fail("boundaries", "expected a non-empty array of tables [[boundaries]]")
+        segments: list[list[float]] = []
+        arcs: list[list[float]] = []
+        for i, item in enumerate(items):
+            where = f"boundaries[{i}]."
+            if not isinstance(item, dict):
+                raise self.fail(f"boundaries[{i}]", "expected a table")
+            kind = item.get("type")
+            if kind == "segment":
+                self.check_keys(item, {"type", "start", "end"}, where)
+                a = self.point(item.get("start"), where + "start")
+                b = self.point(item.get("end"), where + "end")
+                if a == b:
+                    raise self.fail(where + "end", "segment has zero length")
+                segments.append(a + b)
+            elif kind == "polyline":
+                self.check_keys(item, {"type", "points", "closed"}, where)
+                pts = item.get("points")
+                if not isinstance(pts, list) or len(pts) < 2:
+                    raise self.fail(where + "points", "expected at least 2 points")
+                pts = [self.point(p, f"{where}points[{j}]") for j, p in enumerate(pts)]
+                closed = item.get("closed", False)
+                if not isinstance(closed, bool):
+                    raise self.fail(where + "closed", "expected true or false")
+                if closed:
+                    pts.append(pts[0])
+                for a, b in zip(pts[:-1], pts[1:], strict=True):
+                    if a != b:
+                        segments.append(a + b)
+            elif kind in ("arc", "circle"):
+                keys = {"type", "center", "radius_m"} | ({"start_deg", "end_deg"}
+                                                          if kind == "arc" else set())
+                self.check_keys(item, keys, where)
+                c = self.point(item.get("center"), where + "center")
+                r = self.number(item, "radius_m", where, positive=True)
+                if kind == "circle":
+                    start, span = 0.0, TWO_PI
+                else:
+                    s_deg = self.number(item, "start_deg", where)
+                    e_deg = self.number(item, "end_deg", where)
+                    if e_deg <= s_deg or e_deg - s_deg > 360.0:
+                        raise self.fail(where + "end_deg",
+                                        "must be greater than start_deg, by at most 360")
+                    start, span = math.radians(s_deg), math.radians(e_deg - s_deg)
+                arcs.append([c[0], c[1], r, start, span])
+            else:
+                raise self.fail(where + "type",
+                                f"expected 'segment', 'polyline', 'arc' or 'circle', got {kind!r}")
+        return (np.array(segments, float).reshape(-1, 4), np.array(arcs, float).reshape(-1, 5))
+
+    def robots(self, items: Any) -> tuple[RobotSpec, ...]:
+        if not isinstance(items, list):
+            raise self.fail("robots", "expected an array of tables [[robots]]")
+        out: list[RobotSpec] = []
+        for i, item in enumerate(items):
+            where = f"robots[{i}]."
+            if not isinstance(item, dict):
+                raise self.fail(f"robots[{i}]", "expected a table")
+            self.check_keys(item, {"id", "start_pose", "schedule"}, where)
+            rid = item.get("id")
+            if not isinstance(rid, str) or not rid:
+                raise self.fail(where + "id", "expected a non-empty string")
+            if any(r.robot_id == rid for r in out):
+                raise self.fail(where + "id", f"duplicate robot id {rid!r}")
+            x, y, th = self.point(item.get("start_pose"), where + "start_pose", 3)
+            sched = item.get("schedule")
+            if not isinstance(sched, list) or not sched:
+                raise self.fail(where + "schedule", "expected a non-empty array of "
+                                "[v_mps, omega_degps, steps] rows")
+            rows: list[tuple[float, float]] = []
+            for j, row in enumerate(sched):
+                key = f"{where}schedule[{j}]"
+                v, w, n = self.point(row, key, 3)
+                if n != int(n) or n < 1:
+                    raise self.fail(key, f"step count must be a positive integer, got {n}")
+                rows.extend([(v, math.radians(w))] * int(n))
+            out.append(RobotSpec(robot_id=rid, start_pose=np.array([x, y, math.radians(th)]),
+                                 schedule=np.array(rows, float)))
+        return tuple(out)

@@ -1,0 +1,45 @@
+"""Planar rigid-body helpers (SE(2)), angles in radians."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def wrap_angle(angle_rad: float | np.ndarray) -> float | np.ndarray:
+    """Wrap an angle (or array of angles) to [-pi, pi)."""
+    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def pose_to_matrix(pose: np.ndarray | tuple[float, float, float]) -> np.ndarray:
+    """Homogeneous 3x3 matrix of pose ``[x1, x2, theta]``."""
+    x, y, th = float(pose[0]), float(pose[1]), float(pose[2])
+    c, s = math.cos(th), math.sin(th)
+    return np.array([[c, -s, x], [s, c, y], [0.0, 0.0, 1.0]])
+
+
+def matrix_to_pose(matrix: np.ndarray) -> np.ndarray:
+    """Pose ``[x1, x2, theta]`` of a homogeneous 3x3 matrix."""
+    return np.array([matrix[0, 2], matrix[1, 2], math.atan2(matrix[1, 0], matrix[0, 0])])
+
+
+def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Pose ``a ⊕ b``: ``b`` expressed in the frame of ``a``, returned in a's parent frame."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return np.array(
+        [a[0] + c * b[0] - s * b[1], a[1] + s * b[0] + c * b[1], wrap_angle(a[2] + b[2])]
+    )
+
+
+def inverse(a: np.ndarray) -> np.ndarray:
+    """Pose ``⊖a`` such that ``a ⊕ ⊖a`` is the identity."""
+    c, s = math.cos(a[2]), math.sin(a[2])
+    return np.array([-c * a[0] - s * a[1], s * a[0] - c * a[1], wrap_angle(-a[2])])
+
+
+def transform_points(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """Points (N, 2) given in the frame of ``pose`` expressed in its parent frame."""
+    c, s = math.cos(pose[2]), math.sin(pose[2])
+    rot = np.array([[c, -s], [s, c]])
+    return points @ rot.T + np.asarray(pose[:2])
