@@ -1,0 +1,206 @@
+"""One typed configuration for the polynomial SLAM filter, with the paper's defaults.
+
+Every field can be overridden from a TOML table (``[slam]`` in a robot or experiment
+config); :func:`config_from_mapping` validates types and ranges and raises
+:class:`~slam_core.errors.ConfigError` naming the file, the key and the problem.
+
+Paper values (seed paper, Section 4): m = 3, rho in [0.08, 0.24] m, sigma in [0.10, 0.30] m,
+eps_M = 5, eps_Z = 10, K = 150, R = 0.35 m, gamma_M = 0.35 m, range noise 0.02 m, heading
+process noise 0.01 deg, P0 = diag(0.05^2, 0.05^2, ?).  Values the paper lost or never gave
+are marked "choice" and documented in docs/algorithm-choices.md.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+from slam_core import khepera3
+from slam_core.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class SlamConfig:
+    # --- map storage
+    max_landmarks: int = 128
+    """L_max: landmark slots preallocated in the state and covariance."""
+    degree: int = 3
+    """m: polynomial degree."""
+
+    # --- extraction / association (paper)
+    rho_min_m: float = 0.08
+    rho_max_m: float = 0.24
+    sigma_min_m: float = 0.10
+    sigma_max_m: float = 0.30
+    eps_bad: int = 5
+    """eps_M: |Q_bad| above which a landmark is refitted; also |R| (points resampled)."""
+    eps_cluster: int = 10
+    """eps_Z: cluster size above which a new landmark is fitted."""
+    divergence_k: float = 150.0
+    """K: thresholds grow until ||P_pose|| = K ||P0||; beyond, the filter is divergent."""
+    cluster_radius_m: float = 0.35
+    """R: neighbour radius for clustering unmapped points."""
+    merge_gamma_m: float = 0.35
+    """gamma_M: overlap LMS error below which two polynomials are merged."""
+
+    # --- extraction / association (choices)
+    merge_min_overlap_m: float = 0.05
+    """choice: shortest common region (on the variate axis) that counts as an overlap."""
+    max_fit_rms_m: float = 0.06
+    """choice: a new landmark whose fit residual RMS exceeds this is not created."""
+    max_clusters: int = 32
+    """choice: cluster slots; the stalest cluster is dropped when all are in use."""
+    cluster_max_age_steps: int = 40
+    """choice: a cluster that got no point for this many steps is dropped."""
+
+    # --- measurement model
+    range_noise_std_m: float = 0.02
+    gate_chi2: float = 9.0
+    """choice: innovation gate nu^2 / S (1 dof); 9.0 ~ 3 sigma."""
+    min_incidence_sin: float = 0.2
+    """choice: skip rays meeting the curve at less than asin(0.2) ~ 11.5 deg (grazing)."""
+    min_range_m: float = khepera3.US_MIN_RANGE_M
+    max_range_m: float = khepera3.US_MAX_RANGE_M
+    sensor_poses: tuple[tuple[float, float, float], ...] = khepera3.ULTRASOUND_POSES
+    """(x_m, y_m, heading_rad) of each range sensor in the body frame."""
+
+    # --- motion model
+    wheelbase_m: float = khepera3.WHEELBASE_M
+    metres_per_count: float = khepera3.METRES_PER_COUNT
+    wheel_slip_std: float = 0.005
+    """choice: relative std of each wheel's travel per step."""
+    position_noise_std_m: float = 0.001
+    """choice (lost in the paper's text): additive position noise std per step."""
+    heading_noise_std_rad: float = math.radians(0.01)
+    """paper: 0.01 deg heading process noise per step."""
+
+    # --- initial covariance
+    initial_pose_std: tuple[float, float, float] = (0.05, 0.05, math.radians(1.0))
+    """sqrt(diag(P0)): paper 0.05 m, 0.05 m; heading lost in the text (choice: 1 deg)."""
+
+    def __post_init__(self) -> None:
+        validate(self)
+
+    @property
+    def n_sensors(self) -> int:
+        return len(self.sensor_poses)
+
+
+def _check(cond: bool, key: str, problem: str, source: str = "") -> None:
+    if not cond:
+        where = f"{source}: " if source else ""
+        raise ConfigError(f"{where}{key}: {problem}")
+
+
+def validate(cfg: SlamConfig, source: str = "") -> None:
+    """Range checks; raises ConfigError on the first problem."""
+    for name in ("max_landmarks", "degree", "eps_bad", "eps_cluster", "max_clusters",
+                 "cluster_max_age_steps"):
+        val = getattr(cfg, name)
+        _check(isinstance(val, int) and not isinstance(val, bool) and val >= 1, name,
+               f"expected a positive integer, got {val!r}", source)
+    _check(1 <= cfg.degree <= 5, "degree", f"must be 1..5, got {cfg.degree}", source)
+    _check(cfg.eps_cluster > cfg.degree, "eps_cluster", "must exceed the polynomial degree",
+           source)
+    for name in ("rho_min_m", "rho_max_m", "sigma_min_m", "sigma_max_m", "divergence_k",
+                 "cluster_radius_m", "merge_gamma_m", "range_noise_std_m", "gate_chi2",
+                 "wheelbase_m", "metres_per_count", "max_range_m", "max_fit_rms_m"):
+        val = getattr(cfg, name)
+        _check(isinstance(val, int | float) and math.isfinite(val) and val > 0, name,
+               f"expected a finite number > 0, got {val!r}", source)
+    for name in ("merge_min_overlap_m", "wheel_slip_std", "position_noise_std_m",
+                 "heading_noise_std_rad", "min_range_m", "min_incidence_sin"):
+        val = getattr(cfg, name)
+        _check(isinstance(val, int | float) and math.isfinite(val) and val >= 0, name,
+               f"expected a finite number >= 0, got {val!r}", source)
+    _check(cfg.rho_min_m <= cfg.rho_max_m, "rho_max_m", "must be >= rho_min_m", source)
+    _check(cfg.sigma_min_m <= cfg.sigma_max_m, "sigma_max_m", "must be >= sigma_min_m", source)
+    _check(cfg.rho_min_m < cfg.sigma_min_m, "sigma_min_m", "must exceed rho_min_m", source)
+    _check(cfg.rho_max_m < cfg.sigma_max_m, "sigma_max_m", "must exceed rho_max_m", source)
+    _check(cfg.min_range_m < cfg.max_range_m, "max_range_m", "must exceed min_range_m", source)
+    _check(cfg.min_incidence_sin < 1.0, "min_incidence_sin", "must be < 1", source)
+    _check(len(cfg.initial_pose_std) == 3 and all(
+        math.isfinite(v) and v > 0 for v in cfg.initial_pose_std), "initial_pose_std",
+        "expected 3 finite numbers > 0", source)
+    _check(len(cfg.sensor_poses) >= 1 and all(
+        len(p) == 3 and all(math.isfinite(v) for v in p) for p in cfg.sensor_poses),
+        "sensor_poses", "expected a list of [x_m, y_m, heading] rows", source)
+
+
+#: TOML keys that are given in degrees for readability, mapped to the field they set.
+_DEGREE_KEYS = {
+    "heading_noise_std_deg": "heading_noise_std_rad",
+}
+
+
+def config_from_mapping(table: dict[str, Any], source: str = "<config>",
+                        base: SlamConfig | None = None) -> SlamConfig:
+    """Build a SlamConfig from a TOML table; unknown keys and bad values are errors.
+
+    ``initial_pose_std`` is ``[x_m, y_m, heading_deg]``; ``sensor_poses`` rows are
+    ``[x_m, y_m, heading_deg]``; ``heading_noise_std_deg`` is in degrees.
+    """
+    base = base or SlamConfig()
+    known = {f.name: f for f in fields(SlamConfig)}
+    changes: dict[str, Any] = {}
+    for key, val in table.items():
+        prefix = f"{source}: slam.{key}"
+        if key in _DEGREE_KEYS:
+            if isinstance(val, bool) or not isinstance(val, int | float):
+                raise ConfigError(f"{prefix}: expected a number, got {val!r}")
+            changes[_DEGREE_KEYS[key]] = math.radians(val)
+            continue
+        if key not in known or key in _DEGREE_KEYS.values():
+            allowed = sorted((set(known) - set(_DEGREE_KEYS.values())) | set(_DEGREE_KEYS))
+            raise ConfigError(f"{prefix}: unknown key (known: {', '.join(allowed)})")
+        default = getattr(base, key)
+        if key == "initial_pose_std":
+            if not (isinstance(val, list) and len(val) == 3
+                    and all(isinstance(v, int | float) and not isinstance(v, bool) for v in val)):
+                raise ConfigError(f"{prefix}: expected [x_m, y_m, heading_deg]")
+            changes[key] = (float(val[0]), float(val[1]), math.radians(val[2]))
+        elif key == "sensor_poses":
+            if not (isinstance(val, list) and val and all(
+                    isinstance(r, list) and len(r) == 3
+                    and all(isinstance(v, int | float) and not isinstance(v, bool) for v in r)
+                    for r in val)):
+                raise ConfigError(f"{prefix}: expected a list of [x_m, y_m, heading_deg] rows")
+            changes[key] = tuple((float(r[0]), float(r[1]), math.radians(r[2])) for r in val)
+        elif isinstance(default, bool) or isinstance(val, bool):
+            raise ConfigError(f"{prefix}: unexpected boolean {val!r}")
+        elif isinstance(default, int):
+            if not isinstance(val, int):
+                raise ConfigError(f"{prefix}: expected an integer, got {val!r}")
+            changes[key] = val
+        elif isinstance(default, float):
+            if not isinstance(val, int | float):
+                raise ConfigError(f"{prefix}: expected a number, got {val!r}")
+            changes[key] = float(val)
+        else:  # pragma: no cover - every field type is handled above
+            raise ConfigError(f"{prefix}: unsupported key")
+    try:
+        cfg = replace(base, **changes)
+    except ConfigError as err:
+        raise ConfigError(f"{source}: slam.{err}") from None
+    return cfg
+
+
+def load_config(path: str | Path) -> SlamConfig:
+    """Read the ``[slam]`` table of a TOML file (a missing table means all defaults)."""
+    path = Path(path)
+    try:
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read: {err.strerror or err}") from err
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: not valid TOML: {err}") from err
+    table = doc.get("slam", {})
+    if not isinstance(table, dict):
+        raise ConfigError(f"{path}: slam: expected a table")
+    return config_from_mapping(table, source=str(path))
+
+
+__all__ = ["SlamConfig", "config_from_mapping", "load_config", "validate"]

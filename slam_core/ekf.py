@@ -1,0 +1,233 @@
+"""EKF over the augmented state ``X = [x1, x2, theta, c0_1 ... c0_n]`` with fixed storage.
+
+Storage is preallocated for ``L_max`` landmarks.  The active covariance ``P`` (N x N,
+N = 3 + n) is kept *contiguous* in the first N*N entries of one flat buffer, so every step
+works on a plain C-contiguous view and BLAS can update it in place; only inserting or
+removing a landmark (rare) re-lays the block out, an O(N^2) copy.
+
+Cost per step: predict is O(n) (only the pose block and the pose-map cross-covariance
+change); an update with k associated ranges is O(k N^2) flops in a handful of numpy/BLAS
+calls (the rows of H have four non-zeros each: x1, x2, theta, c0_q).
+
+Names follow filterpy / Bar-Shalom: ``x``, ``P``, ``F``, ``Q``, ``H``, ``S``, ``K``, ``y``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.linalg import cho_factor, cho_solve
+from scipy.linalg.blas import dgemm
+
+from slam_core.errors import MapFullError
+from slam_core.geometry import wrap_angle
+
+
+class PolyEKF:
+    """The filter of one robot.  Shapes: ``x`` (N,), ``P`` (N, N), N = 3 + n_landmarks."""
+
+    def __init__(self, max_landmarks: int, initial_pose: np.ndarray,
+                 initial_cov: np.ndarray) -> None:
+        self.max_landmarks = int(max_landmarks)
+        size = 3 + self.max_landmarks
+        self._x_buf = np.zeros(size)
+        self._P_buf = np.zeros(size * size)
+        self._row_buf = np.zeros(size)
+        self.n_landmarks = 0
+        self._x_buf[:3] = initial_pose
+        self.P[:, :] = initial_cov
+        self.F = np.eye(3)
+        self.Q = np.zeros((3, 3))
+
+    # ------------------------------------------------------------------ views
+    @property
+    def dim(self) -> int:
+        return 3 + self.n_landmarks
+
+    @property
+    def x(self) -> np.ndarray:
+        """State view (N,): pose then c0 of each landmark slot."""
+        return self._x_buf[: self.dim]
+
+    @property
+    def P(self) -> np.ndarray:
+        """Covariance view (N, N), C-contiguous."""
+        n = self.dim
+        return self._P_buf[: n * n].reshape(n, n)
+
+    @property
+    def pose(self) -> np.ndarray:
+        return self._x_buf[:3]
+
+    @property
+    def pose_cov(self) -> np.ndarray:
+        return self.P[:3, :3]
+
+    # ------------------------------------------------------------------ predict
+    def predict(self, delta_left_m: float, delta_right_m: float, wheelbase_m: float,
+                wheel_std_m: tuple[float, float], additive_std: tuple[float, float, float]
+                ) -> None:
+        """Differential-drive prediction from wheel travel increments.
+
+        Parameters
+        ----------
+        delta_left_m, delta_right_m : wheel travel since the last step (m).
+        wheelbase_m : distance between the wheels (m).
+        wheel_std_m : std of each increment (m) — odometry noise, mapped through G_u.
+        additive_std : (m, m, rad) std of the additive process noise W.
+        """
+        ds = 0.5 * (delta_left_m + delta_right_m)
+        dth = (delta_right_m - delta_left_m) / wheelbase_m
+        x = self._x_buf
+        mid = x[2] + 0.5 * dth
+        c, s = math.cos(mid), math.sin(mid)
+        # x_k|k-1 = f(x_k-1, u)
+        x[0] += ds * c
+        x[1] += ds * s
+        x[2] = wrap_angle(x[2] + dth)
+        # F = df/dx: only the theta column differs from I
+        F = self.F
+        F[0, 2], F[1, 2] = -ds * s, ds * c
+        # G_u = df/d(dl, dr)
+        k = ds / (2.0 * wheelbase_m)
+        gu = np.array([[0.5 * c + k * s, 0.5 * c - k * s],
+                       [0.5 * s - k * c, 0.5 * s + k * c],
+                       [-1.0 / wheelbase_m, 1.0 / wheelbase_m]])
+        # Q = G_u diag(sigma_l^2, sigma_r^2) G_u^T + W
+        Q = self.Q
+        Q[:, :] = (gu * np.square(wheel_std_m)) @ gu.T
+        Q[np.diag_indices(3)] += np.square(additive_std)
+        P = self.P
+        # P_xx <- F P_xx F^T + Q
+        P[:3, :3] = F @ P[:3, :3] @ F.T + Q
+        if self.n_landmarks:
+            # P_xm <- F P_xm: rows 0 and 1 gain F[i, 2] * row 2;  P_mx = P_xm^T
+            row = self._row_buf[: self.n_landmarks]
+            np.multiply(P[2, 3:], F[0, 2], out=row)
+            P[0, 3:] += row
+            np.multiply(P[2, 3:], F[1, 2], out=row)
+            P[1, 3:] += row
+            P[3:, :3] = P[:3, 3:].T
+
+    # ------------------------------------------------------------------ update
+    def update(self, innovations: np.ndarray, H_pose: np.ndarray, H_c0: np.ndarray,
+               slots: np.ndarray, R: np.ndarray | float,
+               gate_chi2: float = math.inf) -> np.ndarray:
+        """Batched EKF update with k sparse rows.
+
+        Row i of H has ``H_pose[i]`` (3,) on the pose and ``H_c0[i]`` on ``c0`` of landmark
+        ``slots[i]``; everything else is zero.  Only the gathered columns of P are used:
+
+            S = H P H^T + R                      (k, k)
+            K = P H^T S^-1                       (N, k)
+            x <- x + K y
+            P <- P - (P H^T) S^-1 (P H^T)^T      (in place, one BLAS call)
+
+        Parameters
+        ----------
+        innovations : (k,) y = z - h(x).
+        H_pose : (k, 3).
+        H_c0 : (k,).
+        slots : (k,) landmark slot of each row.
+        R : scalar or (k,) measurement noise variances.
+        gate_chi2 : rows with y_i^2 / S_ii above it are dropped before the update.
+
+        Returns
+        -------
+        (k,) bool: the rows that passed the gate and were applied.
+        """
+        k = len(innovations)
+        if k == 0:
+            return np.zeros(0, bool)
+        cols, inverse = np.unique(slots, return_inverse=True)
+        gather = np.concatenate([np.arange(3), 3 + cols])
+        # H restricted to the gathered columns: (k, 3 + len(cols))
+        Hs = np.zeros((k, len(gather)))
+        Hs[:, :3] = H_pose
+        Hs[np.arange(k), 3 + inverse] = H_c0
+        P = self.P
+        # P H^T (N, k) from the gathered columns only
+        PHt = P[:, gather] @ Hs.T
+        # S = H P H^T + R
+        S = Hs @ PHt[gather]
+        S[np.diag_indices(k)] += R
+        S = 0.5 * (S + S.T)
+        # innovation gate: y_i^2 / S_ii <= chi2 (S of a subset of rows is a sub-block)
+        accepted = innovations**2 <= gate_chi2 * np.diag(S)
+        if not accepted.all():
+            if not accepted.any():
+                return accepted
+            PHt, S, innovations = PHt[:, accepted], S[np.ix_(accepted, accepted)], \
+                innovations[accepted]
+        factor = cho_factor(S, lower=True, check_finite=False)
+        # K = P H^T S^-1
+        K = cho_solve(factor, PHt.T, check_finite=False).T
+        self.x[:] += K @ innovations
+        self._x_buf[2] = wrap_angle(self._x_buf[2])
+        # P <- P - K (P H^T)^T  (P.T is Fortran-ordered: dgemm writes into P's memory)
+        dgemm(-1.0, PHt, K, beta=1.0, c=P.T, trans_b=1, overwrite_c=1)
+        return accepted
+
+    def update_sequential(self, innovations: np.ndarray, H_pose: np.ndarray,
+                          H_c0: np.ndarray, slots: np.ndarray, R: float) -> None:
+        """The same update as :meth:`update` as k scalar updates (for checks and bench)."""
+        for i in range(len(innovations)):
+            self.update(innovations[i:i + 1], H_pose[i:i + 1], H_c0[i:i + 1],
+                        slots[i:i + 1], R)
+
+    def symmetrize(self) -> None:
+        """P <- (P + P^T) / 2, against round-off asymmetry."""
+        P = self.P
+        P += P.T
+        P *= 0.5
+
+    # ------------------------------------------------------------------ map changes
+    def _relayout(self, new_dim: int) -> None:
+        """Move the active N x N block to the contiguous layout of size ``new_dim``."""
+        old = self.P.copy()
+        n = min(old.shape[0], new_dim)
+        self._P_buf[: new_dim * new_dim] = 0.0
+        self._P_buf[: new_dim * new_dim].reshape(new_dim, new_dim)[:n, :n] = old[:n, :n]
+
+    def add_landmark(self, c0: float, G_pose: np.ndarray, meas_var: float) -> int:
+        """Augment the state with a new c0 (Neira-Tardos), return its slot.
+
+        The new landmark is modelled as c0 = g(pose, y): ``G_pose`` (3,) = dg/dpose at the
+        current estimate, ``meas_var`` = G_y V G_y^T.
+
+            P_new,: = G_x P_x,:             P_new,new = G_x P_xx G_x^T + G_y V G_y^T
+        """
+        if self.n_landmarks >= self.max_landmarks:
+            raise MapFullError(
+                f"landmark store full: {self.max_landmarks} landmarks (raise max_landmarks)")
+        n = self.dim
+        self._relayout(n + 1)
+        self.n_landmarks += 1
+        P = self.P
+        cross = G_pose @ P[:3, :n]
+        P[n, :n] = cross
+        P[:n, n] = cross
+        P[n, n] = float(G_pose @ P[:3, :3] @ G_pose) + meas_var
+        self._x_buf[n] = c0
+        return self.n_landmarks - 1
+
+    def remove_landmark(self, slot: int) -> int:
+        """Remove landmark ``slot``; the last landmark moves into the hole.
+
+        Returns the slot that moved (``slot`` itself when it was the last), so that the
+        caller can move its per-landmark metadata the same way.
+        """
+        last = self.n_landmarks - 1
+        if not 0 <= slot <= last:
+            raise IndexError(f"no landmark slot {slot}")
+        P = self.P
+        i, j = 3 + slot, 3 + last
+        if slot != last:
+            self._x_buf[i] = self._x_buf[j]
+            P[i, :] = P[j, :]
+            P[:, i] = P[:, j]
+            P[i, i] = P[j, j]
+        self._relayout(self.dim - 1)
+        self.n_landmarks -= 1
+        return last

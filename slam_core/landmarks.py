@@ -1,0 +1,91 @@
+"""The map's shape landmarks, stored in fixed arrays aligned with the EKF's c0 slots.
+
+Slot ``q`` holds the variate axis, ``xi_ref``, the shape coefficients ``b_m..b_1`` and the
+domain of the polynomial whose ``c0`` is ``X[3 + q]``; plus a stable id, a revision
+counter (bumped when the shape changes) and the landmark's ``Q_bad`` set.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from slam_core.polynomial import polyder, polyval, sample_curve
+
+
+class LandmarkStore:
+    def __init__(self, max_landmarks: int, degree: int, eps_bad: int) -> None:
+        L = max_landmarks
+        self.degree = degree
+        self.axis = np.zeros(L, np.int8)
+        self.xi_ref = np.zeros(L)
+        self.shape = np.zeros((L, degree))
+        self.domain = np.zeros((L, 2))
+        self.ids = np.zeros(L, np.int64)
+        self.revision = np.zeros(L, np.int64)
+        self.created_step = np.zeros(L, np.int64)
+        #: Q_bad(p_q): rows (x1, x2, weight), at most eps_bad + 1 before a refit
+        self.qbad = np.zeros((L, eps_bad + 1, 3))
+        self.qbad_count = np.zeros(L, np.int64)
+        self.count = 0
+        self.next_id = 1
+
+    def set(self, slot: int, axis: int, xi_ref: float, shape: np.ndarray,
+            domain: tuple[float, float]) -> None:
+        self.axis[slot] = axis
+        self.xi_ref[slot] = xi_ref
+        self.shape[slot] = shape
+        self.domain[slot] = domain
+        self.qbad_count[slot] = 0
+
+    def append(self, axis: int, xi_ref: float, shape: np.ndarray,
+               domain: tuple[float, float], step: int) -> int:
+        slot = self.count
+        self.count += 1
+        self.set(slot, axis, xi_ref, shape, domain)
+        self.ids[slot] = self.next_id
+        self.next_id += 1
+        self.revision[slot] = 0
+        self.created_step[slot] = step
+        return slot
+
+    def move(self, src: int, dst: int) -> None:
+        """Copy slot ``src`` into ``dst`` (after the EKF moved its c0 the same way)."""
+        for arr in (self.axis, self.xi_ref, self.shape, self.domain, self.ids, self.revision,
+                    self.created_step, self.qbad, self.qbad_count):
+            arr[dst] = arr[src]
+
+    def pop(self, slot: int, moved_from: int) -> None:
+        if moved_from != slot:
+            self.move(moved_from, slot)
+        self.count -= 1
+
+    # ------------------------------------------------------------------ geometry
+    def approximation_error(self, points: np.ndarray, c0: np.ndarray) -> np.ndarray:
+        """Approximation error of each point (k, 2) against every landmark: (k, n).
+
+        Inside a landmark's domain: the residual |p(u) - v| divided by sqrt(1 + p'(u)^2)
+        (the first-order perpendicular distance — choice, the paper says "LMS error");
+        outside: the distance to the nearer endpoint Q_m / Q_M.
+        """
+        n = self.count
+        if n == 0:
+            return np.empty((len(points), 0))
+        axis = self.axis[:n].astype(bool)
+        U = np.where(axis, points[:, 1:2], points[:, 0:1])   # (k, n)
+        V = np.where(axis, points[:, 0:1], points[:, 1:2])
+        shape = self.shape[:n].T                               # (m, n)
+        W = U - self.xi_ref[:n]
+        pv = polyval(shape, c0, W)
+        dp = polyder(shape, W)
+        inside_err = np.abs(pv - V) / np.sqrt(1.0 + dp * dp)
+        lo, hi = self.domain[:n, 0], self.domain[:n, 1]
+        ends_u = np.stack([lo, hi])                            # (2, n)
+        ends_v = polyval(shape, c0, ends_u - self.xi_ref[:n])
+        d_lo = np.hypot(U - ends_u[0], V - ends_v[0])
+        d_hi = np.hypot(U - ends_u[1], V - ends_v[1])
+        inside = (U >= lo) & (U <= hi)
+        return np.where(inside, inside_err, np.minimum(d_lo, d_hi))
+
+    def curve_points(self, slot: int, c0: float, n: int) -> np.ndarray:
+        return sample_curve(int(self.axis[slot]), float(self.xi_ref[slot]), self.shape[slot],
+                            c0, tuple(self.domain[slot]), n)

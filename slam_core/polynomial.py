@@ -1,0 +1,178 @@
+"""Polynomial boundary landmarks: evaluation, weighted LMS fitting, ray intersection.
+
+A landmark of variate axis ``a`` (0 = x1-variate, 1 = x2-variate) is the curve of points
+whose coordinate ``u = x[a]`` lies in the domain ``[xi_start, xi_end]`` and whose other
+coordinate is ``v = x[1 - a] = p(u)``, with
+
+    p(u) = b_m (u - xi_ref)^m + ... + b_1 (u - xi_ref) + c0.
+
+``shape = [b_m, ..., b_1]`` (highest degree first) is fixed by extraction; ``c0`` lives in
+the EKF state.  Centering on ``xi_ref`` (the domain centre) keeps the fit well conditioned.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class PolyFit:
+    """Result of a weighted LMS fit."""
+
+    axis: int
+    xi_ref: float
+    shape: np.ndarray
+    """(m,) coefficients b_m..b_1."""
+    c0: float
+    domain: tuple[float, float]
+    c0_var: float
+    """Variance of c0 from the fit (residual-based, floored by the point noise)."""
+    rms_m: float
+    """Weighted RMS of the perpendicular-ish residuals."""
+
+    def coefficients(self) -> np.ndarray:
+        """All coefficients highest degree first, c0 last (numpy.polyval order)."""
+        return np.append(self.shape, self.c0)
+
+
+def polyval(shape: np.ndarray, c0: float, w: np.ndarray | float) -> np.ndarray | float:
+    """p at offsets ``w = u - xi_ref`` (Horner)."""
+    acc = 0.0 * w
+    for b in shape:
+        acc = (acc + b) * w
+    return acc + c0
+
+
+def polyder(shape: np.ndarray, w: np.ndarray | float) -> np.ndarray | float:
+    """p' at offsets ``w = u - xi_ref``."""
+    m = len(shape)
+    acc = 0.0 * w
+    for i, b in enumerate(shape[:-1]):
+        acc = (acc + (m - i) * b) * w
+    return acc + shape[-1] if m else acc
+
+
+def principal_axis(points: np.ndarray, weights: np.ndarray | None = None) -> int:
+    """0 (x1-variate) when the points spread more along x1 than x2, else 1."""
+    w = np.ones(len(points)) if weights is None else weights
+    mean = np.average(points, axis=0, weights=w)
+    d = points - mean
+    cov = (d * w[:, None]).T @ d
+    evals, evecs = np.linalg.eigh(cov)
+    direction = evecs[:, -1]
+    return 0 if abs(direction[0]) >= abs(direction[1]) else 1
+
+
+def fit_polynomial(points: np.ndarray, weights: np.ndarray, degree: int,
+                   axis: int | None = None, noise_std_m: float = 0.0) -> PolyFit:
+    """Weighted least-squares fit of a degree-``degree`` polynomial to points (N, 2).
+
+    The variate axis is the points' principal direction unless ``axis`` is given.  The
+    degree is reduced when the points cannot support it (fewer than degree + 2 points, or a
+    domain too short to resolve higher powers).
+    """
+    pts = np.asarray(points, float)
+    w = np.asarray(weights, float)
+    if axis is None:
+        axis = principal_axis(pts, w)
+    u, v = pts[:, axis], pts[:, 1 - axis]
+    lo, hi = float(u.min()), float(u.max())
+    xi_ref = 0.5 * (lo + hi)
+    half = max(0.5 * (hi - lo), 1e-6)
+    deg = min(degree, max(len(pts) - 2, 0))
+    s = (u - xi_ref) / half
+    # columns s^deg .. s^0, scaled by sqrt(weight)
+    vander = np.vander(s, deg + 1)
+    sw = np.sqrt(w / w.max())
+    coef, *_ = np.linalg.lstsq(vander * sw[:, None], v * sw, rcond=None)
+    resid = v - vander @ coef
+    dof = max(len(pts) - (deg + 1), 1)
+    rms = math.sqrt(float(np.sum(sw**2 * resid**2) / np.sum(sw**2)))
+    sigma2 = max(float(np.sum(sw**2 * resid**2)) / dof, noise_std_m**2)
+    gram = (vander * sw[:, None] ** 2).T @ vander
+    try:
+        c0_var = float(np.linalg.inv(gram)[-1, -1]) * sigma2
+    except np.linalg.LinAlgError:
+        c0_var = sigma2
+    # undo the scaling: coefficient of w^i is coef_i / half^i
+    powers = np.arange(deg, -1, -1)
+    unscaled = coef / half**powers
+    shape = np.zeros(degree)
+    if deg:
+        shape[degree - deg:] = unscaled[:-1]
+    return PolyFit(axis=axis, xi_ref=xi_ref, shape=shape, c0=float(unscaled[-1]),
+                   domain=(lo, hi), c0_var=c0_var, rms_m=rms)
+
+
+def sample_curve(axis: int, xi_ref: float, shape: np.ndarray, c0: float,
+                 domain: tuple[float, float], n: int) -> np.ndarray:
+    """``n`` points equally spaced (on the variate axis) along the curve, shape (n, 2)."""
+    u = np.linspace(domain[0], domain[1], n)
+    v = polyval(shape, c0, u - xi_ref)
+    out = np.empty((n, 2))
+    out[:, axis], out[:, 1 - axis] = u, v
+    return out
+
+
+def sample_arclength(axis: int, xi_ref: float, shape: np.ndarray, c0: float,
+                     domain: tuple[float, float], step_m: float) -> np.ndarray:
+    """Points every ``step_m`` of curvilinear abscissa along the curve, shape (K, 2)."""
+    fine = sample_curve(axis, xi_ref, shape, c0, domain, 512)
+    seg = np.hypot(*np.diff(fine, axis=0).T)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    targets = np.arange(0.0, s[-1] + 1e-12, step_m)
+    return np.stack([np.interp(targets, s, fine[:, 0]), np.interp(targets, s, fine[:, 1])], 1)
+
+
+def ray_intersection(axis: int, xi_ref: float, shape: np.ndarray, c0: float,
+                     domain: tuple[float, float], origin: tuple[float, float], phi: float,
+                     t_guess: float) -> tuple[float, float] | None:
+    """Distance ``t`` along the ray (origin, heading ``phi``) to the curve, and p' there.
+
+    Solves F(t) = p(o_u + t d_u) - (o_v + t d_v) = 0 by Newton from ``t_guess`` (the
+    measured range), falling back to all real roots of the cubic in t.  Returns ``None``
+    when the ray meets the curve nowhere inside the domain at t > 0.
+    """
+    c, s = math.cos(phi), math.sin(phi)
+    ou, ov = (origin[0], origin[1]) if axis == 0 else (origin[1], origin[0])
+    du, dv = (c, s) if axis == 0 else (s, c)
+    lo, hi = domain
+    t = t_guess
+    for _ in range(6):
+        w = ou + t * du - xi_ref
+        f = polyval(shape, c0, w) - (ov + t * dv)
+        g = polyder(shape, w) * du - dv
+        if g == 0.0:
+            break
+        step = f / g
+        t -= step
+        if abs(step) < 1e-10:
+            break
+    u = ou + t * du
+    if t > 0.0 and lo - 1e-9 <= u <= hi + 1e-9 and abs(
+            polyval(shape, c0, u - xi_ref) - (ov + t * dv)) < 1e-7:
+        return t, float(polyder(shape, u - xi_ref))
+    # fallback: F(t) as a polynomial in t, all real roots
+    w0 = ou - xi_ref
+    poly_t = np.zeros(1)
+    for b in shape:  # Horner in t: acc = (acc + b) * (w0 + du t)
+        poly_t = np.polymul(np.polyadd(poly_t, [b]), [du, w0])
+    poly_t = np.polyadd(poly_t, [c0])
+    poly_t = np.polysub(poly_t, [dv, ov])
+    poly_t = np.trim_zeros(poly_t, "f")
+    if len(poly_t) < 2:
+        return None
+    roots = np.roots(poly_t)
+    best = None
+    for r in roots:
+        if abs(r.imag) > 1e-9 or r.real <= 0.0:
+            continue
+        u = ou + r.real * du
+        if lo - 1e-9 <= u <= hi + 1e-9 and (best is None or r.real < best):
+            best = float(r.real)
+    if best is None:
+        return None
+    return best, float(polyder(shape, ou + best * du - xi_ref))

@@ -1,0 +1,418 @@
+"""Single-robot polynomial SLAM (seed paper, Section 3.1): one step per sampling period.
+
+    encoder increments ──► predict ──► points π_i from the predicted pose and ranges
+                                        │ approximation error vs every landmark
+                        ε ≤ ρ_k ────────┼──► EKF range update with p_k (batched, gated)
+                   ρ_k < ε ≤ σ_k ───────┼──► Q_bad(p_k) ──(> ε_M)──► refit p_k ──► merge?
+                        ε > σ_k ────────┴──► cluster ──(> ε_Z)──► new landmark ──► merge
+                                                                      └──► augment X, P
+
+Choices the paper leaves open are marked "choice" and collected in
+docs/algorithm-choices.md.  No I/O here: the caller supplies encoder increments (m) and
+ranges (m, ``nan`` = no return) and gets a :class:`StepReport`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from slam_core.clusters import ClusterSet
+from slam_core.config import SlamConfig
+from slam_core.ekf import PolyEKF
+from slam_core.errors import MapFullError
+from slam_core.landmarks import LandmarkStore
+from slam_core.polynomial import (
+    PolyFit,
+    fit_polynomial,
+    polyder,
+    polyval,
+    ray_intersection,
+    sample_curve,
+)
+
+SYMMETRIZE_EVERY = 10
+
+
+@dataclass
+class StepReport:
+    """What one step did; times in seconds."""
+
+    step: int
+    ranges: int = 0
+    updates: int = 0
+    gated: int = 0
+    bad: int = 0
+    unmapped: int = 0
+    created: int = 0
+    refitted: int = 0
+    merged: int = 0
+    map_full: int = 0
+    diverged: bool = False
+    rho_m: float = 0.0
+    sigma_m: float = 0.0
+    predict_s: float = 0.0
+    update_s: float = 0.0
+    extraction_s: float = 0.0
+
+
+def position_norm(P: np.ndarray) -> float:
+    """||P_pose||: largest eigenvalue of the 2x2 position block (m^2) — choice."""
+    a, b, c = P[0, 0], P[0, 1], P[1, 1]
+    return 0.5 * (a + c) + math.sqrt(0.25 * (a - c) ** 2 + b * b)
+
+
+class PolySlam:
+    """The filter and map of one robot, in the robot's own start frame."""
+
+    def __init__(self, config: SlamConfig | None = None) -> None:
+        cfg = self.config = config or SlamConfig()
+        P0 = np.diag(np.square(cfg.initial_pose_std))
+        self.ekf = PolyEKF(cfg.max_landmarks, np.zeros(3), P0)
+        self.landmarks = LandmarkStore(cfg.max_landmarks, cfg.degree, cfg.eps_bad)
+        self.clusters = ClusterSet(cfg.max_clusters, cfg.eps_cluster + 1, cfg.cluster_radius_m)
+        self.p0_norm = position_norm(P0)
+        self.step_count = 0
+        self.map_full_events = 0
+        self._sensor_xy = np.array([p[:2] for p in cfg.sensor_poses])
+        self._sensor_beta = np.array([p[2] for p in cfg.sensor_poses])
+        self._quant_var = cfg.metres_per_count**2 / 6.0
+        self._R = cfg.range_noise_std_m**2
+
+    # ------------------------------------------------------------------ step
+    def step(self, delta_left_m: float, delta_right_m: float,
+             ranges_m: np.ndarray) -> StepReport:
+        """Predict with the wheel increments, then update and map with the ranges."""
+        cfg, ekf, lm = self.config, self.ekf, self.landmarks
+        self.step_count += 1
+        rep = StepReport(step=self.step_count)
+        t0 = time.perf_counter()
+        wheel_std = (math.sqrt((cfg.wheel_slip_std * delta_left_m) ** 2 + self._quant_var),
+                     math.sqrt((cfg.wheel_slip_std * delta_right_m) ** 2 + self._quant_var))
+        ekf.predict(delta_left_m, delta_right_m, cfg.wheelbase_m, wheel_std,
+                    (cfg.position_noise_std_m, cfg.position_noise_std_m,
+                     cfg.heading_noise_std_rad))
+        t1 = time.perf_counter()
+        rep.predict_s = t1 - t0
+
+        # adaptive thresholds (paper, Section 3.1), linear in ||P|| up to K ||P0||
+        limit = cfg.divergence_k * self.p0_norm
+        pnorm = position_norm(ekf.P)
+        rep.diverged = pnorm > limit
+        frac = min(pnorm / limit, 1.0)
+        rho = rep.rho_m = cfg.rho_min_m + (cfg.rho_max_m - cfg.rho_min_m) * frac
+        sigma = rep.sigma_m = cfg.sigma_min_m + (cfg.sigma_max_m - cfg.sigma_min_m) * frac
+
+        z = np.asarray(ranges_m, float)
+        valid = np.isfinite(z) & (z >= cfg.min_range_m) & (z <= cfg.max_range_m)
+        sensors = np.flatnonzero(valid)
+        rep.ranges = len(sensors)
+        if not len(sensors):
+            self._finish(rep, t1)
+            return rep
+        z = z[sensors]
+        origins, phis = self._rays(sensors)
+        points = origins + z[:, None] * np.stack([np.cos(phis), np.sin(phis)], 1)
+        n = lm.count
+        if n:
+            err = lm.approximation_error(points, ekf.x[3:])
+            best = np.argmin(err, axis=1)
+            eps = err[np.arange(len(sensors)), best]
+        else:
+            best = np.zeros(len(sensors), np.int64)
+            eps = np.full(len(sensors), np.inf)
+
+        # --- EKF update with the well-approximated ranges
+        good = np.flatnonzero(eps <= rho)
+        extend: list[int] = []
+        if len(good):
+            y, Hp, Hc, slots = [], [], [], []
+            for r in good:
+                row = self._range_row(int(best[r]), origins[r], phis[r], z[r], sensors[r])
+                if row is None:
+                    extend.append(int(r))
+                    continue
+                y.append(row[0])
+                Hp.append(row[1])
+                Hc.append(row[2])
+                slots.append(int(best[r]))
+            if y:
+                accepted = ekf.update(np.array(y), np.array(Hp), np.array(Hc),
+                                      np.array(slots), self._R, gate_chi2=cfg.gate_chi2)
+                rep.updates = int(np.count_nonzero(accepted))
+                rep.gated = len(y) - rep.updates
+        if self.step_count % SYMMETRIZE_EVERY == 0:
+            ekf.symmetrize()
+        t2 = time.perf_counter()
+        rep.update_s = t2 - t1
+
+        # --- landmark extraction from the remaining points, taken at the posterior pose
+        rest = np.flatnonzero(eps > rho)
+        if len(rest) or extend:
+            idx = np.concatenate([rest, np.array(extend, np.int64)])
+            origins, phis = self._rays(sensors[idx])
+            pts = origins + z[idx, None] * np.stack([np.cos(phis), np.sin(phis)], 1)
+            weight = 1.0 / max(position_norm(ekf.P), 1e-12)
+            for p, r in zip(pts, idx, strict=True):
+                if eps[r] <= sigma:
+                    rep.bad += 1
+                    self._add_bad(int(best[r]), p, weight, rep)
+                else:
+                    rep.unmapped += 1
+                    self._add_unmapped(p, weight, rep)
+        self.clusters.expire(self.step_count, cfg.cluster_max_age_steps)
+        self._finish(rep, t2)
+        return rep
+
+    def _finish(self, rep: StepReport, t_start: float) -> None:
+        rep.extraction_s = time.perf_counter() - t_start
+
+    def _rays(self, sensors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """World-frame origins (k, 2) and headings (k,) of the given sensors."""
+        x1, x2, th = self.ekf.pose
+        c, s = math.cos(th), math.sin(th)
+        sxy = self._sensor_xy[sensors]
+        origins = np.stack([x1 + c * sxy[:, 0] - s * sxy[:, 1],
+                            x2 + s * sxy[:, 0] + c * sxy[:, 1]], 1)
+        return origins, th + self._sensor_beta[sensors]
+
+    # ------------------------------------------------------------------ measurement model
+    def predicted_range(self, slot: int, sensor: int, t_guess: float
+                        ) -> tuple[float, np.ndarray, float] | None:
+        """h(X) for sensor ``sensor`` against landmark ``slot``: (t, H_pose (3,), H_c0)."""
+        origins, phis = self._rays(np.array([sensor]))
+        row = self._range_row(slot, origins[0], phis[0], t_guess, sensor, innovation=False)
+        return row
+
+    def _range_row(self, slot: int, origin: np.ndarray, phi: float, z: float, sensor: int,
+                   innovation: bool = True) -> tuple[float, np.ndarray, float] | None:
+        """Innovation (or prediction) and the four non-zeros of H for one range.
+
+        With g = p'(xi) d_u - d_v:  dt/dc0 = -1/g, dt/do_u = -p'/g, dt/do_v = 1/g,
+        dt/dphi = -t (p' d_u' - d_v') / g, chained through o(theta) and phi = theta + beta.
+        Returns None when the ray misses the landmark's domain or grazes it.
+        """
+        lm, cfg = self.landmarks, self.config
+        axis = int(lm.axis[slot])
+        c0 = self.ekf.x[3 + slot]
+        hit = ray_intersection(axis, lm.xi_ref[slot], lm.shape[slot], c0,
+                               (lm.domain[slot, 0], lm.domain[slot, 1]), origin, phi, z)
+        if hit is None:
+            return None
+        t, slope = hit
+        c, s = math.cos(phi), math.sin(phi)
+        du, dv, du_dphi, dv_dphi = (c, s, -s, c) if axis == 0 else (s, c, c, -s)
+        g = slope * du - dv
+        if abs(g) < cfg.min_incidence_sin * math.sqrt(1.0 + slope * slope):
+            return None
+        dt_dou, dt_dov = -slope / g, 1.0 / g
+        dt_do = (dt_dou, dt_dov) if axis == 0 else (dt_dov, dt_dou)
+        dt_dphi = -t * (slope * du_dphi - dv_dphi) / g
+        sx, sy = self._sensor_xy[sensor]
+        th = self.ekf.pose[2]
+        do1_dth = -sx * math.sin(th) - sy * math.cos(th)
+        do2_dth = sx * math.cos(th) - sy * math.sin(th)
+        H_pose = np.array([dt_do[0], dt_do[1],
+                           dt_do[0] * do1_dth + dt_do[1] * do2_dth + dt_dphi])
+        value = z - t if innovation else t
+        return value, H_pose, -1.0 / g
+
+    # ------------------------------------------------------------------ extraction
+    def _add_bad(self, slot: int, point: np.ndarray, weight: float, rep: StepReport) -> None:
+        lm = self.landmarks
+        k = lm.qbad_count[slot]
+        lm.qbad[slot, k] = (point[0], point[1], weight)
+        lm.qbad_count[slot] = k + 1
+        if k + 1 > self.config.eps_bad:
+            self._refit(slot, rep)
+
+    def _add_unmapped(self, point: np.ndarray, weight: float, rep: StepReport) -> None:
+        cfg = self.config
+        index = self.clusters.add(point, weight, self.step_count)
+        if self.clusters.count[index] > cfg.eps_cluster:
+            pts = self.clusters.points[index, : self.clusters.count[index]]
+            fit = fit_polynomial(pts[:, :2], pts[:, 2], cfg.degree,
+                                 noise_std_m=cfg.range_noise_std_m)
+            if fit.rms_m > cfg.max_fit_rms_m:
+                # choice: points of two surfaces (a corner): forget the older half
+                self.clusters.drop_oldest(index, len(pts) // 2)
+                return
+            self.clusters.take(index)
+            self._insert(fit, rep)
+
+    def _refit(self, slot: int, rep: StepReport) -> None:
+        """Refit p_k on Q_bad(p_k) ∪ R, R = eps_M equally spaced points of p_k."""
+        cfg, lm, ekf = self.config, self.landmarks, self.ekf
+        bad = lm.qbad[slot, : lm.qbad_count[slot]].copy()
+        lm.qbad_count[slot] = 0
+        ref = lm.curve_points(slot, ekf.x[3 + slot], cfg.eps_bad)
+        w_ref = 1.0 / max(ekf.P[3 + slot, 3 + slot], 1e-12)
+        pts = np.vstack([bad[:, :2], ref])
+        w = np.concatenate([bad[:, 2], np.full(len(ref), w_ref)])
+        fit = fit_polynomial(pts, w, cfg.degree, axis=int(lm.axis[slot]),
+                             noise_std_m=cfg.range_noise_std_m)
+        if fit.rms_m > cfg.max_fit_rms_m:
+            # choice: the bad points belong to another surface; treat them as unmapped
+            for p in bad:
+                self._add_unmapped(p[:2], p[2], rep)
+            return
+        self._set_shape(slot, fit)
+        rep.refitted += 1
+        self._merge_existing(slot, rep)
+
+    def _set_shape(self, slot: int, fit: PolyFit) -> None:
+        """New shape for an existing slot; its c0 covariance is kept (choice)."""
+        lm = self.landmarks
+        lm.set(slot, fit.axis, fit.xi_ref, fit.shape, fit.domain)
+        lm.revision[slot] += 1
+        self.ekf.x[3 + slot] = fit.c0
+
+    def _insert(self, fit: PolyFit, rep: StepReport) -> None:
+        """Merge a freshly extracted polynomial into the map, or augment the state."""
+        target = self._merge_candidate(fit, exclude=-1)
+        if target is not None:
+            self._merge_into(target, fit, 1.0 / fit.c0_var, rep)
+            return
+        try:
+            G = self._c0_pose_jacobian(fit)
+            slot = self.ekf.add_landmark(fit.c0, G, fit.c0_var)
+        except MapFullError:
+            rep.map_full += 1
+            self.map_full_events += 1
+            return
+        self.landmarks.append(fit.axis, fit.xi_ref, fit.shape, fit.domain, self.step_count)
+        assert slot == self.landmarks.count - 1
+        rep.created += 1
+
+    def _c0_pose_jacobian(self, fit: PolyFit) -> np.ndarray:
+        """G_x = dc0/dpose, treating the landmark's points as rigidly attached to the
+        current pose (choice: the points come from several past poses that are no longer in
+        the state; the current one stands for them all).
+
+        A pose perturbation moves the curve point P_ref = (xi_ref, c0) by e_i; c0 at fixed
+        xi_ref then changes by e_i[v] - p'(xi_ref) e_i[u].
+        """
+        x1, x2, _ = self.ekf.pose
+        ref = np.empty(2)
+        ref[fit.axis], ref[1 - fit.axis] = fit.xi_ref, fit.c0
+        e = np.array([[1.0, 0.0], [0.0, 1.0], [-(ref[1] - x2), ref[0] - x1]])
+        slope = fit.shape[-1]
+        return e[:, 1 - fit.axis] - slope * e[:, fit.axis]
+
+    # ------------------------------------------------------------------ merging
+    def _overlap_error(self, axis: int, xi_ref: float, shape: np.ndarray, c0: float,
+                       domain: tuple[float, float], slot: int) -> float | None:
+        """gamma: LMS error of landmark ``slot`` on m + 1 points of the curve in their
+        common region, or None when the common region is shorter than the minimum."""
+        cfg, lm = self.config, self.landmarks
+        dense = sample_curve(axis, xi_ref, np.asarray(shape), c0, domain, 41)
+        u2 = dense[:, lm.axis[slot]]
+        lo, hi = lm.domain[slot]
+        inside = (u2 >= lo) & (u2 <= hi)
+        if np.count_nonzero(inside) < 2:
+            return None
+        u_a = dense[inside, axis]
+        if u_a.max() - u_a.min() < cfg.merge_min_overlap_m:
+            return None
+        probe = sample_curve(axis, xi_ref, np.asarray(shape), c0,
+                             (float(u_a.min()), float(u_a.max())), cfg.degree + 1)
+        err = self._error_to(slot, probe)
+        return float(np.sqrt(np.mean(err**2)))
+
+    def _error_to(self, slot: int, points: np.ndarray) -> np.ndarray:
+        lm = self.landmarks
+        a = int(lm.axis[slot])
+        u, v = points[:, a], points[:, 1 - a]
+        w = u - lm.xi_ref[slot]
+        res = polyval(lm.shape[slot], self.ekf.x[3 + slot], w) - v
+        return np.abs(res) / np.sqrt(1.0 + polyder(lm.shape[slot], w) ** 2)
+
+    def _merge_candidate(self, fit: PolyFit, exclude: int) -> int | None:
+        best, best_gamma = None, self.config.merge_gamma_m
+        for slot in range(self.landmarks.count):
+            if slot == exclude:
+                continue
+            gamma = self._overlap_error(fit.axis, fit.xi_ref, fit.shape, fit.c0, fit.domain,
+                                        slot)
+            if gamma is None:
+                # "p2 included into p" seen from the other side
+                gamma = self._overlap_error_of_slot_on(slot, fit)
+            if gamma is not None and gamma < best_gamma:
+                best, best_gamma = slot, gamma
+        return best
+
+    def _overlap_error_of_slot_on(self, slot: int, fit: PolyFit) -> float | None:
+        """gamma with the roles swapped: points of landmark ``slot`` against ``fit``."""
+        lm = self.landmarks
+        pts = lm.curve_points(slot, self.ekf.x[3 + slot], 41)
+        u = pts[:, fit.axis]
+        inside = (u >= fit.domain[0]) & (u <= fit.domain[1])
+        if np.count_nonzero(inside) < 2:
+            return None
+        ua = pts[inside, lm.axis[slot]]
+        if ua.max() - ua.min() < self.config.merge_min_overlap_m:
+            return None
+        probe = lm.curve_points(slot, self.ekf.x[3 + slot], 41)[inside]
+        idx = np.linspace(0, len(probe) - 1, self.config.degree + 1).round().astype(int)
+        probe = probe[idx]
+        w = probe[:, fit.axis] - fit.xi_ref
+        res = polyval(fit.shape, fit.c0, w) - probe[:, 1 - fit.axis]
+        err = np.abs(res) / np.sqrt(1.0 + polyder(fit.shape, w) ** 2)
+        return float(np.sqrt(np.mean(err**2)))
+
+    def _merge_into(self, slot: int, fit: PolyFit, weight: float, rep: StepReport) -> None:
+        """Replace landmark ``slot`` by one weighted LMS polynomial through eps_M points of
+        each curve (paper, Section 3.3)."""
+        cfg, lm, ekf = self.config, self.landmarks, self.ekf
+        a = sample_curve(fit.axis, fit.xi_ref, fit.shape, fit.c0, fit.domain, cfg.eps_bad)
+        b = lm.curve_points(slot, ekf.x[3 + slot], cfg.eps_bad)
+        w_b = 1.0 / max(ekf.P[3 + slot, 3 + slot], 1e-12)
+        pts = np.vstack([a, b])
+        w = np.concatenate([np.full(len(a), weight), np.full(len(b), w_b)])
+        merged = fit_polynomial(pts, w, cfg.degree, noise_std_m=cfg.range_noise_std_m)
+        self._set_shape(slot, merged)
+        rep.merged += 1
+
+    def _merge_existing(self, slot: int, rep: StepReport) -> None:
+        """After ``slot`` changed shape, merge it with an overlapping landmark if any."""
+        lm, ekf = self.landmarks, self.ekf
+        for _ in range(4):
+            fit = self.landmark_fit(slot)
+            other = self._merge_candidate(fit, exclude=slot)
+            if other is None:
+                return
+            # keep the better-known landmark's slot, drop the other
+            keep, drop = (slot, other) if ekf.P[3 + slot, 3 + slot] <= ekf.P[
+                3 + other, 3 + other] else (other, slot)
+            self._merge_into(keep, self.landmark_fit(drop),
+                             1.0 / max(ekf.P[3 + drop, 3 + drop], 1e-12), rep)
+            moved = ekf.remove_landmark(drop)
+            lm.pop(drop, moved)
+            slot = drop if moved == keep else keep
+
+    # ------------------------------------------------------------------ read-out
+    def landmark_fit(self, slot: int) -> PolyFit:
+        lm = self.landmarks
+        return PolyFit(axis=int(lm.axis[slot]), xi_ref=float(lm.xi_ref[slot]),
+                       shape=lm.shape[slot].copy(), c0=float(self.ekf.x[3 + slot]),
+                       domain=(float(lm.domain[slot, 0]), float(lm.domain[slot, 1])),
+                       c0_var=float(self.ekf.P[3 + slot, 3 + slot]), rms_m=0.0)
+
+    def export_map(self) -> list[dict]:
+        """The map as documented in docs/map-export.md (robot's own start frame)."""
+        out = []
+        for slot in range(self.landmarks.count):
+            fit = self.landmark_fit(slot)
+            out.append({
+                "id": int(self.landmarks.ids[slot]),
+                "axis": "x1" if fit.axis == 0 else "x2",
+                "xi_ref": fit.xi_ref,
+                "coefficients": [float(c) for c in fit.coefficients()],
+                "domain": list(fit.domain),
+                "c0_variance": fit.c0_var,
+                "revision": int(self.landmarks.revision[slot]),
+            })
+        return out
