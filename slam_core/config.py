@@ -58,6 +58,9 @@ class SlamConfig:
 
     # --- measurement model
     range_noise_std_m: float = 0.02
+    shape_noise_std_m: float = 0.03
+    """choice: std of the cubic's approximation error of the true boundary, added to the
+    range noise in R (a cubic only approximates corners, arcs and bumps)."""
     gate_chi2: float = 9.0
     """choice: innovation gate nu^2 / S (1 dof); 9.0 ~ 3 sigma."""
     min_incidence_sin: float = 0.2
@@ -78,8 +81,13 @@ class SlamConfig:
     """paper: 0.01 deg heading process noise per step."""
 
     # --- initial covariance
-    initial_pose_std: tuple[float, float, float] = (0.05, 0.05, math.radians(1.0))
-    """sqrt(diag(P0)): paper 0.05 m, 0.05 m; heading lost in the text (choice: 1 deg)."""
+    threshold_p0_std: tuple[float, float, float] = (0.05, 0.05, math.radians(1.0))
+    """sqrt(diag(P0)) of the adaptive-threshold formula: paper 0.05 m, 0.05 m; heading
+    lost in the text (choice: 1 deg)."""
+    initial_pose_std: tuple[float, float, float] = (0.001, 0.001, math.radians(0.1))
+    """choice: sqrt(diag) of the filter's initial covariance.  R_j,0 *is* the start pose,
+    so the true initial error in the robot's own frame is zero; the paper's P0 lets the
+    pose float against a map anchored nowhere (measured: worse NEES and nu, see README)."""
 
     def __post_init__(self) -> None:
         validate(self)
@@ -111,7 +119,7 @@ def validate(cfg: SlamConfig, source: str = "") -> None:
         val = getattr(cfg, name)
         _check(isinstance(val, int | float) and math.isfinite(val) and val > 0, name,
                f"expected a finite number > 0, got {val!r}", source)
-    for name in ("merge_min_overlap_m", "wheel_slip_std", "position_noise_std_m",
+    for name in ("merge_min_overlap_m", "wheel_slip_std", "shape_noise_std_m", "position_noise_std_m",
                  "heading_noise_std_rad", "min_range_m", "min_incidence_sin"):
         val = getattr(cfg, name)
         _check(isinstance(val, int | float) and math.isfinite(val) and val >= 0, name,
@@ -122,9 +130,10 @@ def validate(cfg: SlamConfig, source: str = "") -> None:
     _check(cfg.rho_max_m < cfg.sigma_max_m, "sigma_max_m", "must exceed rho_max_m", source)
     _check(cfg.min_range_m < cfg.max_range_m, "max_range_m", "must exceed min_range_m", source)
     _check(cfg.min_incidence_sin < 1.0, "min_incidence_sin", "must be < 1", source)
-    _check(len(cfg.initial_pose_std) == 3 and all(
-        math.isfinite(v) and v > 0 for v in cfg.initial_pose_std), "initial_pose_std",
-        "expected 3 finite numbers > 0", source)
+    for name in ("initial_pose_std", "threshold_p0_std"):
+        val = getattr(cfg, name)
+        _check(len(val) == 3 and all(math.isfinite(v) and v > 0 for v in val), name,
+               "expected 3 finite numbers > 0", source)
     _check(len(cfg.sensor_poses) >= 1 and all(
         len(p) == 3 and all(math.isfinite(v) for v in p) for p in cfg.sensor_poses),
         "sensor_poses", "expected a list of [x_m, y_m, heading] rows", source)
@@ -157,7 +166,7 @@ def config_from_mapping(table: dict[str, Any], source: str = "<config>",
             allowed = sorted((set(known) - set(_DEGREE_KEYS.values())) | set(_DEGREE_KEYS))
             raise ConfigError(f"{prefix}: unknown key (known: {', '.join(allowed)})")
         default = getattr(base, key)
-        if key == "initial_pose_std":
+        if key in ("initial_pose_std", "threshold_p0_std"):
             if not (isinstance(val, list) and len(val) == 3
                     and all(isinstance(v, int | float) and not isinstance(v, bool) for v in val)):
                 raise ConfigError(f"{prefix}: expected [x_m, y_m, heading_deg]")

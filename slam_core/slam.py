@@ -74,13 +74,13 @@ class PolySlam:
         self.ekf = PolyEKF(cfg.max_landmarks, np.zeros(3), P0)
         self.landmarks = LandmarkStore(cfg.max_landmarks, cfg.degree, cfg.eps_bad)
         self.clusters = ClusterSet(cfg.max_clusters, cfg.eps_cluster + 1, cfg.cluster_radius_m)
-        self.p0_norm = position_norm(P0)
+        self.p0_norm = position_norm(np.diag(np.square(cfg.threshold_p0_std)))
         self.step_count = 0
         self.map_full_events = 0
         self._sensor_xy = np.array([p[:2] for p in cfg.sensor_poses])
         self._sensor_beta = np.array([p[2] for p in cfg.sensor_poses])
         self._quant_var = cfg.metres_per_count**2 / 6.0
-        self._R = cfg.range_noise_std_m**2
+        self._R = cfg.range_noise_std_m**2 + cfg.shape_noise_std_m**2
 
     # ------------------------------------------------------------------ step
     def step(self, delta_left_m: float, delta_right_m: float,
@@ -264,11 +264,14 @@ class PolySlam:
         self._merge_existing(slot, rep)
 
     def _set_shape(self, slot: int, fit: PolyFit) -> None:
-        """New shape for an existing slot; its c0 covariance is kept (choice)."""
+        """New shape for an existing slot.  Choice: its covariance row is kept and the
+        fit's own c0 variance is added to its diagonal (the re-fitted curve is no better
+        known than before, and it moved by an amount the filter did not estimate)."""
         lm = self.landmarks
         lm.set(slot, fit.axis, fit.xi_ref, fit.shape, fit.domain)
         lm.revision[slot] += 1
         self.ekf.x[3 + slot] = fit.c0
+        self.ekf.P[3 + slot, 3 + slot] += fit.c0_var
 
     def _insert(self, fit: PolyFit, rep: StepReport) -> None:
         """Merge a freshly extracted polynomial into the map, or augment the state."""
@@ -278,7 +281,9 @@ class PolySlam:
             return
         try:
             G = self._c0_pose_jacobian(fit)
-            slot = self.ekf.add_landmark(fit.c0, G, fit.c0_var)
+            # choice: the points come from several poses whose errors are not in the
+            # state; their c0 is no better known than one range reading
+            slot = self.ekf.add_landmark(fit.c0, G, max(fit.c0_var, self._R))
         except MapFullError:
             rep.map_full += 1
             self.map_full_events += 1
