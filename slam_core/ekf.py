@@ -17,7 +17,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve
 from scipy.linalg.blas import dgemm
 
 from slam_core.errors import MapFullError
@@ -39,6 +38,7 @@ class PolyEKF:
         self.P[:, :] = initial_cov
         self.F = np.eye(3)
         self.Q = np.zeros((3, 3))
+        self._Gu = np.zeros((3, 2))
 
     # ------------------------------------------------------------------ views
     @property
@@ -89,15 +89,17 @@ class PolyEKF:
         # F = df/dx: only the theta column differs from I
         F = self.F
         F[0, 2], F[1, 2] = -ds * s, ds * c
-        # G_u = df/d(dl, dr)
+        # Q = G_u diag(sigma_l^2, sigma_r^2) G_u^T + W,  G_u = df/d(dl, dr)
         k = ds / (2.0 * wheelbase_m)
-        gu = np.array([[0.5 * c + k * s, 0.5 * c - k * s],
-                       [0.5 * s - k * c, 0.5 * s + k * c],
-                       [-1.0 / wheelbase_m, 1.0 / wheelbase_m]])
-        # Q = G_u diag(sigma_l^2, sigma_r^2) G_u^T + W
+        gu = self._Gu
+        gu[0, 0], gu[0, 1] = 0.5 * c + k * s, 0.5 * c - k * s
+        gu[1, 0], gu[1, 1] = 0.5 * s - k * c, 0.5 * s + k * c
+        gu[2, 0], gu[2, 1] = -1.0 / wheelbase_m, 1.0 / wheelbase_m
         Q = self.Q
-        Q[:, :] = (gu * np.square(wheel_std_m)) @ gu.T
-        Q[np.diag_indices(3)] += np.square(additive_std)
+        np.matmul(gu * (wheel_std_m[0] ** 2, wheel_std_m[1] ** 2), gu.T, out=Q)
+        Q[0, 0] += additive_std[0] ** 2
+        Q[1, 1] += additive_std[1] ** 2
+        Q[2, 2] += additive_std[2] ** 2
         P = self.P
         # P_xx <- F P_xx F^T + Q
         P[:3, :3] = F @ P[:3, :3] @ F.T + Q
@@ -140,19 +142,19 @@ class PolyEKF:
         k = len(innovations)
         if k == 0:
             return np.zeros(0, bool)
-        cols, inverse = np.unique(slots, return_inverse=True)
-        gather = np.concatenate([np.arange(3), 3 + cols])
+        cols = sorted(set(int(q) for q in slots))
+        gather = [0, 1, 2] + [3 + q for q in cols]
+        where = {q: 3 + i for i, q in enumerate(cols)}
         # H restricted to the gathered columns: (k, 3 + len(cols))
         Hs = np.zeros((k, len(gather)))
         Hs[:, :3] = H_pose
-        Hs[np.arange(k), 3 + inverse] = H_c0
+        Hs[np.arange(k), [where[int(q)] for q in slots]] = H_c0
         P = self.P
         # P H^T (N, k) from the gathered columns only
         PHt = P[:, gather] @ Hs.T
         # S = H P H^T + R
         S = Hs @ PHt[gather]
         S[np.diag_indices(k)] += R
-        S = 0.5 * (S + S.T)
         # innovation gate: y_i^2 / S_ii <= chi2 (S of a subset of rows is a sub-block)
         accepted = innovations**2 <= gate_chi2 * np.diag(S)
         if not accepted.all():
@@ -160,9 +162,8 @@ class PolyEKF:
                 return accepted
             PHt, S, innovations = PHt[:, accepted], S[np.ix_(accepted, accepted)], \
                 innovations[accepted]
-        factor = cho_factor(S, lower=True, check_finite=False)
-        # K = P H^T S^-1
-        K = cho_solve(factor, PHt.T, check_finite=False).T
+        # K = P H^T S^-1  (S is k x k, k <= number of sensors)
+        K = np.linalg.solve(S, PHt.T).T
         self.x[:] += K @ innovations
         self._x_buf[2] = wrap_angle(self._x_buf[2])
         # P <- P - K (P H^T)^T  (P.T is Fortran-ordered: dgemm writes into P's memory)

@@ -86,6 +86,16 @@ class LandmarkStore:
         inside = (U >= lo) & (U <= hi)
         return np.where(inside, inside_err, np.minimum(d_lo, d_hi))
 
+    def bounding_boxes(self, c0: np.ndarray, samples: int = 5) -> np.ndarray:
+        """Approximate (n, 4) boxes [x1_min, x2_min, x1_max, x2_max] from a few samples."""
+        n = self.count
+        frac = np.linspace(0.0, 1.0, samples)[:, None]
+        U = self.domain[:n, 0] + frac * (self.domain[:n, 1] - self.domain[:n, 0])  # (s, n)
+        V = polyval(self.shape[:n].T, c0[:n], U - self.xi_ref[:n])
+        axis = self.axis[:n].astype(bool)
+        X1, X2 = np.where(axis, V, U), np.where(axis, U, V)
+        return np.stack([X1.min(0), X2.min(0), X1.max(0), X2.max(0)], 1)
+
     def curve_points(self, slot: int, c0: float, n: int) -> np.ndarray:
         return sample_curve(int(self.axis[slot]), float(self.xi_ref[slot]), self.shape[slot],
                             c0, tuple(self.domain[slot]), n)

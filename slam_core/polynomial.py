@@ -140,11 +140,19 @@ def ray_intersection(axis: int, xi_ref: float, shape: np.ndarray, c0: float,
     ou, ov = (origin[0], origin[1]) if axis == 0 else (origin[1], origin[0])
     du, dv = (c, s) if axis == 0 else (s, c)
     lo, hi = domain
-    t = t_guess
-    for _ in range(6):
+    coeffs = [float(b) for b in shape]
+    t = float(t_guess)
+    f = math.inf
+    for _ in range(8):
         w = ou + t * du - xi_ref
-        f = polyval(shape, c0, w) - (ov + t * dv)
-        g = polyder(shape, w) * du - dv
+        val, der = 0.0, 0.0
+        for b in coeffs:  # Horner for p - c0 and p' together
+            der = der * w + val
+            val = val * w + b
+        der = der * w + val
+        val = val * w
+        f = val + c0 - (ov + t * dv)
+        g = der * du - dv
         if g == 0.0:
             break
         step = f / g
@@ -152,8 +160,7 @@ def ray_intersection(axis: int, xi_ref: float, shape: np.ndarray, c0: float,
         if abs(step) < 1e-10:
             break
     u = ou + t * du
-    if t > 0.0 and lo - 1e-9 <= u <= hi + 1e-9 and abs(
-            polyval(shape, c0, u - xi_ref) - (ov + t * dv)) < 1e-7:
+    if t > 0.0 and lo - 1e-9 <= u <= hi + 1e-9 and abs(f) < 1e-7:
         return t, float(polyder(shape, u - xi_ref))
     # fallback: F(t) as a polynomial in t, all real roots
     w0 = ou - xi_ref

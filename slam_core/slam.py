@@ -337,7 +337,16 @@ class PolySlam:
 
     def _merge_candidate(self, fit: PolyFit, exclude: int) -> int | None:
         best, best_gamma = None, self.config.merge_gamma_m
-        for slot in range(self.landmarks.count):
+        if self.landmarks.count == 0:
+            return None
+        # cheap prefilter: only landmarks whose box comes within gamma_M of the new curve's
+        pts = sample_curve(fit.axis, fit.xi_ref, fit.shape, fit.c0, fit.domain, 5)
+        box = self.landmarks.bounding_boxes(self.ekf.x[3:])
+        g = self.config.merge_gamma_m
+        near = ((box[:, 0] <= pts[:, 0].max() + g) & (box[:, 2] >= pts[:, 0].min() - g)
+                & (box[:, 1] <= pts[:, 1].max() + g) & (box[:, 3] >= pts[:, 1].min() - g))
+        for slot in np.flatnonzero(near):
+            slot = int(slot)
             if slot == exclude:
                 continue
             gamma = self._overlap_error(fit.axis, fit.xi_ref, fit.shape, fit.c0, fit.domain,

@@ -77,9 +77,6 @@ ENTRY_SIZE = _ENTRY.size  # 39
 _F32_MAX = float(np.finfo(np.float32).max)
 #: π rounded to float32 (slightly above π): the largest accepted |angle|.
 _PI32 = _F32.unpack(_F32.pack(math.pi))[0]
-# Cauchy–Schwarz slack for float32-rounded covariances: relative, then absolute (m², rad²).
-_CS_REL_SLACK = 1e-5
-_CS_ABS_SLACK = 1e-36
 
 _HELLO_FLAG_WANTS_MAP = 0x01
 _ENTRY_FLAG_AXIS = 0x01
@@ -113,6 +110,11 @@ class WireFormatError(PolyslamError, ValueError):
 def _round32(value: float) -> float:
     """``value`` rounded to the nearest float32 (|value| must be ≤ the float32 maximum)."""
     return _F32.unpack(_F32.pack(value))[0]
+
+
+def _ulp32(value: float) -> float:
+    """Spacing of float32 numbers at ``value`` (>= the smallest subnormal, 1.4e-45)."""
+    return float(np.spacing(np.float32(abs(value))))
 
 
 def _f32_problem(value: float, kind: str) -> str | None:
@@ -157,8 +159,8 @@ def _cov_problem(upper: Sequence[float]) -> tuple[int, str] | None:
     """Rule for the 6 unique entries (P11, P12, P13, P22, P23, P33) of a 3x3 covariance.
 
     Returns (index of the offending entry, problem).  Judged after float32 rounding: the
-    diagonal must be >= 0 and every correlation at most 1 (Cauchy–Schwarz, with a slack
-    for float32 rounding).
+    diagonal must be >= 0 and every correlation at most 1 (Cauchy–Schwarz), allowing each
+    value one float32 ulp, so that any covariance valid before rounding passes.
     """
     for i, value in enumerate(upper):
         problem = _f32_problem(value, "finite")
@@ -170,8 +172,9 @@ def _cov_problem(upper: Sequence[float]) -> tuple[int, str] | None:
         if var < 0.0:
             return (0, 3, 5)[i], f"variance P{i + 1}{i + 1} must be >= 0, got {var!r}"
     for index, (a, b) in ((1, (0, 1)), (2, (0, 2)), (4, (1, 2))):
-        bound = math.sqrt(diag[a] * diag[b]) * (1.0 + _CS_REL_SLACK) + _CS_ABS_SLACK
-        if abs(r[index]) > bound:
+        # |P_ab| <= sqrt(P_aa P_bb), each side widened by one float32 ulp
+        bound = math.sqrt((diag[a] + _ulp32(diag[a])) * (diag[b] + _ulp32(diag[b])))
+        if abs(r[index]) - _ulp32(r[index]) > bound * (1.0 + 1e-12):
             return index, (
                 f"covariance P{a + 1}{b + 1}={r[index]!r} exceeds sqrt(P{a + 1}{a + 1} "
                 f"P{b + 1}{b + 1})={math.sqrt(diag[a] * diag[b])!r}"
@@ -297,9 +300,10 @@ def cov_to_upper(cov: np.ndarray) -> tuple[float, float, float, float, float, fl
     p = np.asarray(cov, dtype=float)
     if p.shape != (3, 3):
         raise ValueError(f"covariance must have shape (3, 3), got {p.shape}")
-    scale = max(float(np.max(np.abs(p))), np.finfo(float).tiny) if np.all(np.isfinite(p)) else 0
-    if not scale or float(np.max(np.abs(p - p.T))) > 1e-9 * scale:
-        raise ValueError("covariance must be finite and symmetric")
+    if not np.all(np.isfinite(p)):
+        raise ValueError("covariance must be finite")
+    if float(np.max(np.abs(p - p.T))) > 1e-9 * float(np.max(np.abs(p))):
+        raise ValueError("covariance must be symmetric")
     return (
         float(p[0, 0]), float(p[0, 1]), float(p[0, 2]),
         float(p[1, 1]), float(p[1, 2]), float(p[2, 2]),

@@ -1,0 +1,140 @@
+"""``polyslam simulate``: run the filter in a simulated world and score it like the paper."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from firmware_bridge.simulation import RobotRun, run_many
+from mock_hw.world import World, load_world
+from slam_core import metrics
+from slam_core.config import SlamConfig, load_config
+
+#: Table 1 of the seed paper (100 Monte Carlo runs; mu_j was lost in the text).
+PAPER_TABLE1 = {"r1": {"map_error_m": 0.17, "step_s": 0.61},
+                "r2": {"map_error_m": 0.19, "step_s": 0.66},
+                "r3": {"map_error_m": 0.34, "step_s": 0.62}}
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "simulate",
+        help="run the SLAM in a simulated world (default: the paper arena)",
+        description="Run each robot's polynomial EKF SLAM in a simulated world and report "
+                    "the paper's figures: time-averaged pose NEES (mu), map error (nu), "
+                    "ATE RMSE, per-step compute time and landmark count.  Until the team "
+                    "exchange lands, every robot runs alone.",
+    )
+    p.add_argument("--single-robot", action="store_true",
+                   help="each robot maps alone (no rendezvous exchange)")
+    p.add_argument("--robot", action="append", metavar="ID",
+                   help="only this robot (repeatable; default: every robot of the world)")
+    p.add_argument("--world", metavar="FILE", help="world TOML file or packaged name "
+                   "(default: the paper arena); format in docs/world-format.md")
+    p.add_argument("--config", metavar="FILE", help="TOML file whose [slam] table overrides "
+                   "filter parameters (see slam_core/config.py)")
+    p.add_argument("--runs", type=int, default=1, metavar="N",
+                   help="Monte Carlo runs, seeds S..S+N-1, over every core (default 1)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="first seed (default 0)")
+    p.add_argument("--workers", type=int, default=None, metavar="W",
+                   help="worker processes (default: every core)")
+    p.add_argument("--out", metavar="DIR", type=Path,
+                   help="write a PNG and a map export (JSON) per robot of the first run")
+    p.add_argument("--json", metavar="FILE", type=Path, help="write the summary as JSON")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.runs < 1:
+        print("polyslam: error: --runs must be >= 1", file=sys.stderr)
+        return 2
+    world = load_world(args.world)
+    config = load_config(args.config) if args.config else SlamConfig()
+    robot_ids = args.robot or [r.robot_id for r in world.robots]
+    for rid in robot_ids:
+        world.robot(rid)  # unknown ids fail here, before any work
+    seeds = range(args.seed, args.seed + args.runs)
+    runs: dict[str, list[RobotRun]] = {rid: [] for rid in robot_ids}
+    jobs = run_many(world, robot_ids, seeds, config, workers=args.workers)
+    with tqdm(total=len(robot_ids) * args.runs, desc="simulate", unit="run",
+              disable=args.runs * len(robot_ids) < 4, file=sys.stderr) as bar:
+        for result in jobs:
+            runs[result.robot_id].append(result)
+            bar.update()
+    summary = summarize(runs, args.runs, args.seed)
+    print(format_table(summary, world))
+    if args.out:
+        write_outputs(args.out, world, {rid: min(rs, key=lambda r: r.seed)
+                                        for rid, rs in runs.items()})
+        print(f"wrote plots and map exports to {args.out}/")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(summary, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+def summarize(runs: dict[str, list[RobotRun]], n_runs: int, seed: int) -> dict:
+    """Figures averaged over runs, per robot (keys as in the issue's JSON shape)."""
+    robots = {}
+    for rid, rs in runs.items():
+        per = [r.summary() for r in rs]
+        steps = np.concatenate([r.step_s for r in rs])
+        nees_all = np.stack([r.nees for r in rs])  # (runs, K+1)
+        robots[rid] = {
+            "nees_mean": float(np.mean([p["nees_mean"] for p in per])),
+            "map_error_m": float(np.mean([p["map_error_m"] for p in per])),
+            "map_error_m_p95": float(np.percentile([p["map_error_m"] for p in per], 95)),
+            "ate_rmse_m": float(np.mean([p["ate_rmse_m"] for p in per])),
+            "step_ms_median": float(np.median(steps) * 1e3),
+            "step_ms_p99": float(np.percentile(steps, 99) * 1e3),
+            "landmarks": float(np.mean([p["landmarks"] for p in per])),
+            "diverged_runs": int(sum(p["diverged_steps"] > 0 for p in per)),
+            "nees_band_95": list(metrics.nees_band(3, nees_all.shape[0])),
+            "anees_in_band_fraction": _anees_in_band(nees_all),
+            "true_start_pose": per[0]["true_start_pose"],
+        }
+    return {"runs": n_runs, "seed": seed, "robots": robots}
+
+
+def _anees_in_band(nees: np.ndarray) -> float:
+    """Fraction of steps k >= 1 whose average NEES over runs is in the 95 % band."""
+    lo, hi = metrics.nees_band(3, nees.shape[0])
+    anees = nees[:, 1:].mean(axis=0)
+    return float(np.mean((anees >= lo) & (anees <= hi)))
+
+
+def format_table(summary: dict, world: World) -> str:
+    n = summary["runs"]
+    lines = [f"world {world.name!r}, {n} run(s) from seed {summary['seed']}, each robot alone",
+             f"{'robot':6} {'mu (NEES)':>10} {'nu [m]':>8} {'paper nu':>9} {'ATE [m]':>8} "
+             f"{'step ms med/p99':>16} {'paper tau':>10} {'landmarks':>9}"]
+    for rid, r in summary["robots"].items():
+        paper = PAPER_TABLE1.get(rid, {})
+        pnu = f"{paper['map_error_m']:.2f}" if paper else "-"
+        ptau = f"{paper['step_s'] * 1e3:.0f} ms" if paper else "-"
+        lines.append(
+            f"{rid:6} {r['nees_mean']:10.2f} {r['map_error_m']:8.3f} {pnu:>9} "
+            f"{r['ate_rmse_m']:8.3f} {r['step_ms_median']:7.2f}/{r['step_ms_p99']:<8.2f} "
+            f"{ptau:>10} {r['landmarks']:9.1f}")
+    lo, hi = next(iter(summary["robots"].values()))["nees_band_95"]
+    lines.append(f"mu: time-averaged NEES, 3 dof (ideal 3; 95 % chi2 band of a {n}-run average: "
+                 f"[{lo:.2f}, {hi:.2f}]).  Paper tau: Matlab R2012 on an i7 Q720.")
+    return "\n".join(lines)
+
+
+def write_outputs(out: Path, world: World, runs: dict[str, RobotRun]) -> None:
+    from firmware_bridge.plots import plot_run
+
+    out.mkdir(parents=True, exist_ok=True)
+    for rid, run in runs.items():
+        plot_run(run, world, out / f"{rid}.png")
+        export = {"robot": rid, "frame": f"{rid} start frame R_{rid},0", "seed": run.seed,
+                  "degree": len(run.map[0]["coefficients"]) - 1 if run.map else None,
+                  "polynomials": run.map}
+        (out / f"{rid}_map.json").write_text(json.dumps(export, indent=2) + "\n")
