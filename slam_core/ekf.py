@@ -172,9 +172,17 @@ class PolyEKF:
 
     def update_sequential(self, innovations: np.ndarray, H_pose: np.ndarray,
                           H_c0: np.ndarray, slots: np.ndarray, R: float) -> None:
-        """The same update as :meth:`update` as k scalar updates (for checks and bench)."""
+        """The same update as :meth:`update` as k scalar updates (for checks and bench).
+
+        Each innovation is re-linearised about the running estimate:
+        y_i <- y_i - H_i (x - x_before), as a sequential filter would see it.
+        """
+        x_before = self.x.copy()
         for i in range(len(innovations)):
-            self.update(innovations[i:i + 1], H_pose[i:i + 1], H_c0[i:i + 1],
+            q = 3 + int(slots[i])
+            shift = H_pose[i] @ (self.x[:3] - x_before[:3]) + H_c0[i] * (
+                self.x[q] - x_before[q])
+            self.update(np.array([innovations[i] - shift]), H_pose[i:i + 1], H_c0[i:i + 1],
                         slots[i:i + 1], R)
 
     def symmetrize(self) -> None:

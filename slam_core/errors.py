@@ -4,6 +4,7 @@
      ├── InputFileError (ValueError)   a config or world file is malformed: file, key, problem
      │    ├── ConfigError              slam configuration (slam_core.config)
      │    └── WorldError               simulated world (mock_hw.world)
+     ├── WireFormatError (ValueError)  a team message is malformed (slam_core.team.wire)
      ├── MapFullError (RuntimeError)   the landmark store holds L_max landmarks already
      └── FilterDivergedError (RuntimeError)
 """

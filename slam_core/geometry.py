@@ -8,7 +8,7 @@ import numpy as np
 
 
 def wrap_angle(angle_rad: float | np.ndarray) -> float | np.ndarray:
-    """Wrap an angle (or array of angles) to [-pi, pi)."""
+    """Wrap an angle (or array of angles) to [-pi, pi] (pi itself may come out as +pi)."""
     return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
 
 

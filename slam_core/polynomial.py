@@ -157,10 +157,10 @@ def ray_intersection(axis: int, xi_ref: float, shape: np.ndarray, c0: float,
             break
         step = f / g
         t -= step
-        if abs(step) < 1e-10:
+        if abs(step) < 1e-10 or not abs(t) < 1e6:  # converged, or diverging (nan/inf)
             break
     u = ou + t * du
-    if t > 0.0 and lo - 1e-9 <= u <= hi + 1e-9 and abs(f) < 1e-7:
+    if 0.0 < t < 1e6 and lo - 1e-9 <= u <= hi + 1e-9 and abs(f) < 1e-7:
         return t, float(polyder(shape, u - xi_ref))
     # fallback: F(t) as a polynomial in t, all real roots
     w0 = ou - xi_ref
@@ -169,10 +169,11 @@ def ray_intersection(axis: int, xi_ref: float, shape: np.ndarray, c0: float,
         poly_t = np.polymul(np.polyadd(poly_t, [b]), [du, w0])
     poly_t = np.polyadd(poly_t, [c0])
     poly_t = np.polysub(poly_t, [dv, ov])
-    poly_t = np.trim_zeros(poly_t, "f")
-    if len(poly_t) < 2:
+    scale = float(np.max(np.abs(poly_t))) if len(poly_t) else 0.0
+    lead = np.flatnonzero(np.abs(poly_t) > 1e-12 * scale)
+    if scale == 0.0 or len(poly_t) - lead[0] < 2:
         return None
-    roots = np.roots(poly_t)
+    roots = np.roots(poly_t[lead[0]:])
     best = None
     for r in roots:
         if abs(r.imag) > 1e-9 or r.real <= 0.0:

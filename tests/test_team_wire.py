@@ -500,12 +500,15 @@ def test_mutated_frames_are_rejected(data):
 @FUZZ
 @given(st.data())
 def test_mutated_frames_with_recomputed_crc_never_decode_silently_wrong(data):
-    """A corrupt-but-CRC-correct frame (a buggy sender) is rejected, or it decodes to a
-    message that is exactly what those bytes say: re-encoding reproduces them."""
+    """A corrupt frame with a correct CRC (and often a correct length: a buggy sender) is
+    rejected, or it decodes to what those bytes say exactly: re-encoding reproduces them."""
     msg = data.draw(messages)
     original = encode(msg)
     mutated = data.draw(mutations(original))
-    assume(len(mutated) >= FRAME_OVERHEAD)
+    assume(FRAME_OVERHEAD <= len(mutated) < FRAME_OVERHEAD + 2**16)
+    if data.draw(st.booleans()):
+        # Also make the length field agree, so the payload parser sees the change.
+        mutated = mutated[:4] + struct.pack("<H", len(mutated) - FRAME_OVERHEAD) + mutated[6:]
     fixed = refit_crc(mutated)
     result = decode_or_error(fixed)
     if result is not None:

@@ -1,0 +1,104 @@
+"""End-to-end single-robot SLAM in the paper arena: accuracy bounds over seeds."""
+
+import numpy as np
+import pytest
+
+from firmware_bridge.simulation import run_many, run_single
+from mock_hw.robot import SimulatedRobot
+from mock_hw.world import load_world
+from slam_core.config import SlamConfig
+from slam_core.slam import PolySlam
+
+SEEDS = range(6)
+
+
+@pytest.fixture(scope="module")
+def paper_runs():
+    world = load_world()
+    runs = {}
+    for run in run_many(world, ["r1", "r2", "r3"], SEEDS, workers=2):
+        runs.setdefault(run.robot_id, []).append(run)
+    return runs
+
+
+def test_r3_maps_the_arena_within_bounds(paper_runs):
+    runs = paper_runs["r3"]
+    nu = np.array([r.map_error_m for r in runs])
+    ate = np.array([r.ate_rmse_m for r in runs])
+    # measured over 100 seeds: nu ~0.017 m (sd ~0.004), ATE ~0.016 m; bounds leave room
+    assert nu.mean() < 0.035
+    assert ate.mean() < 0.04
+    assert all(len(r.map) >= 8 for r in runs)
+
+
+def test_every_robot_has_a_useful_map(paper_runs):
+    for rid, runs in paper_runs.items():
+        nu = np.array([r.map_error_m for r in runs])
+        assert nu.mean() < 0.06, rid
+        assert np.median([r.ate_rmse_m for r in runs]) < 0.08, rid
+        assert all(r.diverged_steps == 0 for r in runs), rid
+
+
+def test_nees_is_not_wildly_inconsistent(paper_runs):
+    # r2 and r3: time-averaged NEES near 3; r1 (kinked wall) is known to be overconfident
+    for rid in ("r2", "r3"):
+        mu = np.mean([r.nees.mean() for r in paper_runs[rid]])
+        assert 0.5 < mu < 8.0, (rid, mu)
+
+
+def test_same_seed_same_result():
+    world = load_world()
+    a = run_single(world, "r2", 7)
+    b = run_single(world, "r2", 7)
+    np.testing.assert_array_equal(a.est_poses, b.est_poses)
+    assert a.map == b.map
+
+
+def test_covariance_stays_symmetric_positive_definite():
+    world = load_world()
+    spec = world.robot("r1")
+    robot = SimulatedRobot(world, spec.start_pose, np.random.default_rng(11))
+    slam = PolySlam()
+    counts = robot.encoder_counts()
+    worst_asym, worst_eig = 0.0, np.inf
+    for v, w in spec.schedule:
+        robot.set_velocity(v, w)
+        robot.advance(1.0)
+        new = robot.encoder_counts()
+        d = (new - counts) * slam.config.metres_per_count
+        counts = new
+        slam.step(d[0], d[1], robot.ranges())
+        P = slam.ekf.P
+        worst_asym = max(worst_asym, float(np.max(np.abs(P - P.T))))
+        worst_eig = min(worst_eig, float(np.linalg.eigvalsh(0.5 * (P + P.T)).min()))
+    assert slam.landmarks.count > 5
+    assert worst_asym < 1e-12
+    assert worst_eig > 0.0
+
+
+def test_map_full_is_reported_not_raised():
+    world = load_world()
+    cfg = SlamConfig(max_landmarks=3)
+    run = run_single(world, "r3", 0, cfg)
+    assert run.landmarks.max() == 3
+    assert run.map_full_events > 0
+
+
+def test_landmark_store_and_filter_stay_aligned(paper_runs):
+    world = load_world()
+    spec = world.robot("r3")
+    robot = SimulatedRobot(world, spec.start_pose, np.random.default_rng(5))
+    slam = PolySlam()
+    counts = robot.encoder_counts()
+    for v, w in spec.schedule:
+        robot.set_velocity(v, w)
+        robot.advance(1.0)
+        new = robot.encoder_counts()
+        d = (new - counts) * slam.config.metres_per_count
+        counts = new
+        slam.step(d[0], d[1], robot.ranges())
+        assert slam.landmarks.count == slam.ekf.n_landmarks
+        ids = slam.landmarks.ids[: slam.landmarks.count]
+        assert len(set(ids.tolist())) == len(ids)
+        dom = slam.landmarks.domain[: slam.landmarks.count]
+        assert np.all(dom[:, 0] <= dom[:, 1])
