@@ -1,8 +1,8 @@
 """Filter-step benchmark: our sparse EKF step at 16 / 64 / 128 landmarks beside filterpy.
 
-The scene is a regular polygon room (one straight landmark per side, known exactly) with
-the robot circling near its centre, so that every step runs predict, up to five range
-updates and extraction against a map of fixed size.
+The scene is a square room whose walls are known landmarks, plus known landmarks far out
+of view, so that every step runs predict, up to five range updates and extraction against
+a map of fixed size N.
 """
 
 from __future__ import annotations
@@ -22,15 +22,23 @@ from slam_core.slam import PolySlam
 SIZES = (16, 64, 128)
 
 
-def polygon_scene(n_sides: int, radius_m: float = 1.5) -> tuple[World, PolySlam]:
-    """A world whose boundary is a regular n-gon and a filter that knows every side."""
-    ang = np.linspace(0, 2 * math.pi, n_sides + 1)
-    verts = radius_m * np.stack([np.cos(ang), np.sin(ang)], 1)
-    segs = np.hstack([verts[:-1], verts[1:]])
-    world = World(name=f"{n_sides}-gon", period_s=1.0, segments=segs, arcs=np.zeros((0, 5)),
+def bench_scene(n_landmarks: int, room_m: float = 3.0) -> tuple[World, PolySlam]:
+    """A square room whose four walls the filter knows exactly, plus ``n - 4`` more known
+    landmarks far outside it (short walls on a grid 20 m away, never in view): the map has
+    ``n`` landmarks while the robot sees only a few of them, as in a real building."""
+    h = room_m / 2
+    corners = np.array([[-h, -h], [h, -h], [h, h], [-h, h]])
+    walls = [(corners[i], corners[(i + 1) % 4]) for i in range(4)]
+    far = []
+    for i in range(n_landmarks - 4):
+        x0, y0 = 20.0 + 2.0 * (i % 12), 2.0 * (i // 12)
+        far.append((np.array([x0, y0]), np.array([x0 + 1.0, y0 + 0.2])))
+    segs = np.array([np.hstack(w) for w in walls])
+    world = World(name=f"room+{n_landmarks - 4}", period_s=1.0, segments=segs,
+                  arcs=np.zeros((0, 5)),
                   motion_noise=MotionNoise(0.005, 0.0005, math.radians(0.01)))
     slam = PolySlam(SlamConfig(max_landmarks=max(SIZES)))
-    for a, b in zip(verts[:-1], verts[1:], strict=True):
+    for a, b in walls + far:
         d = b - a
         axis = 0 if abs(d[0]) >= abs(d[1]) else 1
         u0, u1 = sorted((a[axis], b[axis]))
@@ -131,7 +139,7 @@ def run_core_bench(steps: int = 2000, reps: int = 300, memory_steps: int = 10_00
     for n in SIZES:
         if progress:
             progress(f"{n} landmarks")
-        world, slam = polygon_scene(n)
+        world, slam = bench_scene(n)
         _drive(world, slam, 50, seed=1)  # warm-up
         timed = _drive(world, slam, steps, seed=2)
         step_s = np.array([t for t, _ in timed])
@@ -154,7 +162,7 @@ def run_core_bench(steps: int = 2000, reps: int = 300, memory_steps: int = 10_00
         }
     if progress:
         progress(f"memory over {memory_steps} steps")
-    world, slam = polygon_scene(64)
+    world, slam = bench_scene(64)
     _drive(world, slam, 100, seed=3)
     tracemalloc.start()
     samples = []

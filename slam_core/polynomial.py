@@ -161,7 +161,7 @@ def ray_intersection(axis: int, xi_ref: float, shape: np.ndarray, c0: float,
             break
     u = ou + t * du
     if 0.0 < t < 1e6 and lo - 1e-9 <= u <= hi + 1e-9 and abs(f) < 1e-7:
-        return t, float(polyder(shape, u - xi_ref))
+        return t, der  # p' at the last iterate; the final step was < 1e-10
     # fallback: F(t) as a polynomial in t, all real roots
     w0 = ou - xi_ref
     poly_t = np.zeros(1)

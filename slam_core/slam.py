@@ -185,10 +185,11 @@ class PolySlam:
         """h(X) for sensor ``sensor`` against landmark ``slot``: (t, H_pose (3,), H_c0)."""
         origins, phis = self._rays(np.array([sensor]))
         row = self._range_row(slot, origins[0], phis[0], t_guess, sensor, innovation=False)
-        return row
+        return None if row is None else (row[0], np.array(row[1]), row[2])
 
     def _range_row(self, slot: int, origin: np.ndarray, phi: float, z: float, sensor: int,
-                   innovation: bool = True) -> tuple[float, np.ndarray, float] | None:
+                   innovation: bool = True
+                   ) -> tuple[float, tuple[float, float, float], float] | None:
         """Innovation (or prediction) and the four non-zeros of H for one range.
 
         With g = p'(xi) d_u - d_v:  dt/dc0 = -1/g, dt/do_u = -p'/g, dt/do_v = 1/g,
@@ -215,8 +216,7 @@ class PolySlam:
         th = self.ekf.pose[2]
         do1_dth = -sx * math.sin(th) - sy * math.cos(th)
         do2_dth = sx * math.cos(th) - sy * math.sin(th)
-        H_pose = np.array([dt_do[0], dt_do[1],
-                           dt_do[0] * do1_dth + dt_do[1] * do2_dth + dt_dphi])
+        H_pose = (dt_do[0], dt_do[1], dt_do[0] * do1_dth + dt_do[1] * do2_dth + dt_dphi)
         value = z - t if innovation else t
         return value, H_pose, -1.0 / g
 
