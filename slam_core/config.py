@@ -58,7 +58,7 @@ class SlamConfig:
 
     # --- measurement model
     range_noise_std_m: float = 0.02
-    shape_noise_std_m: float = 0.03
+    shape_noise_std_m: float = 0.04
     """choice: std of the cubic's approximation error of the true boundary, added to the
     range noise in R (a cubic only approximates corners, arcs and bumps)."""
     gate_chi2: float = 9.0
