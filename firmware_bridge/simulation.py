@@ -49,6 +49,8 @@ class RobotRun:
     diverged_steps: int = 0
     map_full_events: int = 0
     updates: int = 0
+    hits_world: np.ndarray | None = None
+    """(K, n_s, 2) world points the rays hit (nan = no return)."""
 
     def score(self, world: World) -> None:
         self.nees = np.array([metrics.pose_nees(t, e, c) for t, e, c in
@@ -71,47 +73,93 @@ class RobotRun:
         }
 
 
-def run_single(world: World, robot_id: str, seed: int, config: SlamConfig | None = None
-               ) -> RobotRun:
-    """One robot alone in ``world`` for its whole schedule."""
-    spec = world.robot(robot_id)
-    index = [r.robot_id for r in world.robots].index(robot_id)
-    rng = np.random.default_rng([seed, index])
-    robot = SimulatedRobot(world, spec.start_pose, rng)
-    slam = PolySlam(config)
-    m_per_count = slam.config.metres_per_count
-    start_inv = inverse(spec.start_pose)
-    k_total = len(spec.schedule)
-    true_poses = np.zeros((k_total + 1, 3))
-    est = np.zeros((k_total + 1, 3))
-    covs = np.zeros((k_total + 1, 3, 3))
-    step_s = np.zeros(k_total)
-    lms = np.zeros(k_total + 1, np.int64)
-    covs[0] = slam.ekf.pose_cov
-    counts = robot.encoder_counts()
-    diverged = updates = 0
-    for k, (v, omega) in enumerate(spec.schedule):
+class SimAgent:
+    """One simulated robot with its own filter, stepping through its control schedule and
+    recording what the metrics need."""
+
+    def __init__(self, world: World, robot_id: str, seed: int,
+                 config: SlamConfig | None = None) -> None:
+        self.world = world
+        self.spec = world.robot(robot_id)
+        index = [r.robot_id for r in world.robots].index(robot_id)
+        self.seed = seed
+        self.robot = SimulatedRobot(world, self.spec.start_pose, np.random.default_rng([seed, index]))
+        self.slam = PolySlam(config)
+        self._start_inv = inverse(self.spec.start_pose)
+        k_total = len(self.spec.schedule)
+        self.true_poses = np.zeros((k_total + 1, 3))
+        self.est_poses = np.zeros((k_total + 1, 3))
+        self.pose_covs = np.zeros((k_total + 1, 3, 3))
+        self.pose_covs[0] = self.slam.ekf.pose_cov
+        self.step_s = np.zeros(k_total)
+        self.landmarks = np.zeros(k_total + 1, np.int64)
+        n_s = self.slam.config.n_sensors
+        self.ranges = np.full((k_total, n_s), np.nan)
+        """(K, n_s) every range reading (m, nan = no return)."""
+        self.hits_world = np.full((k_total, n_s, 2), np.nan)
+        """(K, n_s, 2) true world points the rays hit (for 'who saw what')."""
+        self.k = 0
+        self._counts = self.robot.encoder_counts()
+        self.diverged = 0
+        self.updates = 0
+
+    @property
+    def robot_id(self) -> str:
+        return self.spec.robot_id
+
+    @property
+    def done(self) -> bool:
+        return self.k >= len(self.spec.schedule)
+
+    def step(self) -> None:
+        """Move the simulated robot one period, then run one filter step."""
+        v, omega = self.spec.schedule[self.k]
+        robot, slam = self.robot, self.slam
         robot.set_velocity(v, omega)
-        robot.advance(world.period_s)
+        robot.advance(self.world.period_s)
         new_counts = robot.encoder_counts()
-        delta = (new_counts - counts) * m_per_count
-        counts = new_counts
+        delta = (new_counts - self._counts) * slam.config.metres_per_count
+        self._counts = new_counts
         ranges = robot.ranges()
         t0 = time.perf_counter()
         rep = slam.step(float(delta[0]), float(delta[1]), ranges)
-        step_s[k] = time.perf_counter() - t0
-        diverged += rep.diverged
-        updates += rep.updates
-        true_poses[k + 1] = compose(start_inv, robot.pose)
-        est[k + 1] = slam.ekf.pose
-        covs[k + 1] = slam.ekf.pose_cov
-        lms[k + 1] = slam.landmarks.count
-    run = RobotRun(robot_id=robot_id, seed=seed, true_start_pose=spec.start_pose.copy(),
-                   true_poses=true_poses, est_poses=est, pose_covs=covs, step_s=step_s,
-                   landmarks=lms, map=slam.export_map(), diverged_steps=diverged,
-                   map_full_events=slam.map_full_events, updates=updates)
-    run.score(world)
-    return run
+        self.step_s[self.k] = time.perf_counter() - t0
+        self.diverged += rep.diverged
+        self.updates += rep.updates
+        self.ranges[self.k] = ranges
+        for i, z in enumerate(ranges):
+            if np.isfinite(z):
+                origin, angle = robot.sensor_origin(i)
+                self.hits_world[self.k, i] = origin + z * np.array([np.cos(angle), np.sin(angle)])
+        self.k += 1
+        self.true_poses[self.k] = compose(self._start_inv, robot.pose)
+        self.record()
+
+    def record(self) -> None:
+        """Store the filter's current estimate as the one of step k (also after a merge)."""
+        self.est_poses[self.k] = self.slam.ekf.pose
+        self.pose_covs[self.k] = self.slam.ekf.pose_cov
+        self.landmarks[self.k] = self.slam.landmarks.count
+
+    def finish(self) -> RobotRun:
+        run = RobotRun(robot_id=self.robot_id, seed=self.seed,
+                       true_start_pose=self.spec.start_pose.copy(),
+                       true_poses=self.true_poses, est_poses=self.est_poses,
+                       pose_covs=self.pose_covs, step_s=self.step_s, landmarks=self.landmarks,
+                       map=self.slam.export_map(), diverged_steps=self.diverged,
+                       map_full_events=self.slam.map_full_events, updates=self.updates)
+        run.hits_world = self.hits_world
+        run.score(self.world)
+        return run
+
+
+def run_single(world: World, robot_id: str, seed: int, config: SlamConfig | None = None
+               ) -> RobotRun:
+    """One robot alone in ``world`` for its whole schedule."""
+    agent = SimAgent(world, robot_id, seed, config)
+    while not agent.done:
+        agent.step()
+    return agent.finish()
 
 
 def _run_job(job: tuple[World, str, int, SlamConfig | None]) -> RobotRun:
