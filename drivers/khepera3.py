@@ -152,8 +152,9 @@ class Khepera3:
     settings
         Link settings; defaults to :class:`LinkSettings` ``()``.
     clock
-        Monotonic time source (s) for the timeouts.  Pass the emulator's clock when the
-        port runs on emulated time (``k3emu://...&clock=virtual``).
+        Monotonic time source (s) for the timeouts.  ``None``: the port's own clock when it
+        has one (``port.clock.monotonic``: the emulator's, which is virtual with
+        ``k3emu://...&clock=virtual``), else :func:`time.monotonic`.
 
     Raises
     ------
@@ -164,10 +165,9 @@ class Khepera3:
     """
 
     def __init__(self, port: str | serial.SerialBase, settings: LinkSettings | None = None, *,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] | None = None) -> None:
         self._closed = True
         self.settings = settings or LinkSettings()
-        self._clock = clock
         self._lock = threading.Lock()
         self._lines = protocol.LineBuffer(b"\n", protocol.MAX_REPLY_CHARS)
         self.stats = LinkStats()
@@ -176,6 +176,13 @@ class Khepera3:
         else:
             self._port = port
         self.name = str(self._port.port)
+        port_clock = getattr(self._port, "clock", None)
+        self._clock = clock or (port_clock.monotonic if port_clock is not None else time.monotonic)
+        if not self._port.is_open:
+            try:
+                self._port.open()
+            except (OSError, ValueError) as err:
+                raise KheperaConnectionError(f"cannot open {self.name!r}: {err}") from err
         self._closed = False
         self.firmware = self.settings.firmware or FirmwareVersion(0, 0)
         self.units: UnitFactors = units_for_firmware(self.firmware)
@@ -201,6 +208,11 @@ class Khepera3:
     @property
     def closed(self) -> bool:
         return self._closed
+
+    @property
+    def port(self) -> serial.SerialBase:
+        """The pyserial port (for ``k3emu://``: ``port.emulator``, ``port.clock``)."""
+        return self._port
 
     def __enter__(self) -> Khepera3:
         return self
