@@ -16,10 +16,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Benchmarks.  --core: one filter step (predict + 5 range updates + "
                     "extraction) at 16, 64 and 128 landmarks, beside filterpy's "
                     "ExtendedKalmanFilter doing the same predict and update, and tracemalloc "
-                    "over 10 000 steps.  --serial: round trips to the emulated Khepera III.",
+                    "over 10 000 steps.  --serial: command round trips to the emulated "
+                    "Khepera III over a pseudo-terminal.  --stack: the onboard loop against "
+                    "the emulated robot.",
     )
     p.add_argument("--core", action="store_true", help="filter-step benchmark (default)")
-    p.add_argument("--serial", action="store_true", help="serial-link benchmark")
+    p.add_argument("--serial", action="store_true",
+                   help="serial-link benchmark: round trips to `polyslam mock-serial` over a pty")
+    p.add_argument("--stack", action="store_true",
+                   help="full-stack benchmark: daemon loop against the emulated robot")
     p.add_argument("--steps", type=int, default=2000, help="timed steps per size (core)")
     p.add_argument("--memory-steps", type=int, default=10_000,
                    help="steps under tracemalloc (core)")
@@ -31,7 +36,7 @@ def run(args: argparse.Namespace) -> int:
     result: dict = {"machine": {"platform": platform.platform(),
                                 "processor": platform.processor() or platform.machine(),
                                 "python": platform.python_version()}}
-    if args.core or not args.serial:
+    if args.core or not (args.serial or args.stack):
         from firmware_bridge.core_bench import format_core_bench, run_core_bench
 
         core = run_core_bench(steps=args.steps, memory_steps=args.memory_steps,
@@ -44,6 +49,12 @@ def run(args: argparse.Namespace) -> int:
         serial = run_serial_bench()
         result["serial"] = serial
         print(format_serial_bench(serial))
+    if args.stack:
+        from firmware_bridge.stack_bench import format_stack_bench, run_stack_bench
+
+        stack = run_stack_bench()
+        result["stack"] = stack
+        print(format_stack_bench(stack))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2) + "\n")
