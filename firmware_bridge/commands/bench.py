@@ -50,7 +50,12 @@ def run(args: argparse.Namespace) -> int:
         result["serial"] = serial
         print(format_serial_bench(serial))
     if args.stack:
-        from firmware_bridge.stack_bench import format_stack_bench, run_stack_bench
+        try:
+            from firmware_bridge.stack_bench import format_stack_bench, run_stack_bench
+        except ModuleNotFoundError:
+            print("polyslam: error: bench --stack needs the onboard daemon (not installed in "
+                  "this build)", file=sys.stderr)
+            return 2
 
         stack = run_stack_bench()
         result["stack"] = stack
