@@ -27,8 +27,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="run the SLAM in a simulated world (default: the paper arena)",
         description="Run each robot's polynomial EKF SLAM in a simulated world and report "
                     "the paper's figures: time-averaged pose NEES (mu), map error (nu), "
-                    "ATE RMSE, per-step compute time and landmark count.  Until the team "
-                    "exchange lands, every robot runs alone.",
+                    "ATE RMSE, per-step compute time and landmark count.  By default the "
+                    "robots run as a team: when two detect each other they exchange "
+                    "polynomials (bytes counted) and merge; the same seeds are also run "
+                    "with every robot alone for comparison.  --single-robot runs only "
+                    "the robots alone.",
     )
     p.add_argument("--single-robot", action="store_true",
                    help="each robot maps alone (no rendezvous exchange)")
@@ -59,6 +62,8 @@ def run(args: argparse.Namespace) -> int:
     for rid in robot_ids:
         world.robot(rid)  # unknown ids fail here, before any work
     seeds = range(args.seed, args.seed + args.runs)
+    if not args.single_robot:
+        return run_team_mode(args, world, config, seeds)
     runs: dict[str, list[RobotRun]] = {rid: [] for rid in robot_ids}
     jobs = run_many(world, robot_ids, seeds, config, workers=args.workers)
     with tqdm(total=len(robot_ids) * args.runs, desc="simulate", unit="run",
@@ -67,7 +72,13 @@ def run(args: argparse.Namespace) -> int:
             runs[result.robot_id].append(result)
             bar.update()
     summary = summarize(runs, args.runs, args.seed)
-    print(format_table(summary, world))
+    print(format_table(summary, world, "each robot alone"))
+    finish(args, world, summary, runs)
+    return 0
+
+
+def finish(args: argparse.Namespace, world: World, summary: dict,
+           runs: dict[str, list[RobotRun]]) -> None:
     if args.out:
         write_outputs(args.out, world, {rid: min(rs, key=lambda r: r.seed)
                                         for rid, rs in runs.items()})
@@ -76,6 +87,53 @@ def run(args: argparse.Namespace) -> int:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(summary, indent=2) + "\n")
         print(f"wrote {args.json}")
+
+
+def run_team_mode(args: argparse.Namespace, world: World, config: SlamConfig,
+                  seeds: range) -> int:
+    from firmware_bridge.team_simulation import run_team_jobs
+
+    robot_ids = args.robot or [r.robot_id for r in world.robots]
+    jobs = []
+    with tqdm(total=len(seeds), desc="simulate (team)", unit="run",
+              disable=len(seeds) < 2, file=sys.stderr) as bar:
+        for job in run_team_jobs(world, seeds, config, workers=args.workers):
+            jobs.append(job)
+            bar.update()
+    team_runs = {rid: [j.team.runs[rid] for j in jobs] for rid in robot_ids}
+    single_runs = {rid: [j.single[rid] for j in jobs] for rid in robot_ids}
+    summary = summarize(team_runs, len(seeds), args.seed)
+    alone = summarize(single_runs, len(seeds), args.seed)
+    for rid in robot_ids:
+        rob = summary["robots"][rid]
+        counters = [j.team.counters[rid] for j in jobs]
+        rob["bytes_sent"] = float(np.mean([c.bytes_sent for c in counters]))
+        rob["bytes_received"] = float(np.mean([c.bytes_received for c in counters]))
+        rob["rendezvous"] = float(np.mean([c.rendezvous for c in counters]))
+        rob["single_robot"] = {k: alone["robots"][rid][k]
+                               for k in ("nees_mean", "map_error_m", "ate_rmse_m", "landmarks")}
+        common = [j.common_error[rid] for j in jobs if rid in j.common_error]
+        if common:
+            rob["common_part"] = {
+                "peer": common[0]["peer"],
+                "map_error_m_team": float(np.nanmean([c["team"] for c in common])),
+                "map_error_m_single": float(np.nanmean([c["single"] for c in common])),
+                "runs_better_with_team": int(sum(c["team"] < c["single"] for c in common)),
+                "runs": len(common),
+            }
+    exchanges = [ex for j in jobs for ex in j.team.exchanges]
+    if exchanges:
+        summary["exchange"] = {
+            "count": len(exchanges),
+            "entries_mean": float(np.mean([e.entries for e in exchanges])),
+            "polynomial_bytes_mean": float(np.mean([e.delta_bytes for e in exchanges])),
+            "polynomial_bytes_max": int(max(e.delta_bytes for e in exchanges)),
+            "raw_points_bytes_mean": float(np.mean([e.raw_points_bytes for e in exchanges])),
+            "grid_bytes_mean": float(np.mean([e.grid_bytes for e in exchanges])),
+        }
+    print(format_table(summary, world, "team exchange on"))
+    print(format_team(summary))
+    finish(args, world, summary, team_runs)
     return 0
 
 
@@ -109,9 +167,9 @@ def _anees_in_band(nees: np.ndarray) -> float:
     return float(np.mean((anees >= lo) & (anees <= hi)))
 
 
-def format_table(summary: dict, world: World) -> str:
+def format_table(summary: dict, world: World, mode: str) -> str:
     n = summary["runs"]
-    lines = [f"world {world.name!r}, {n} run(s) from seed {summary['seed']}, each robot alone",
+    lines = [f"world {world.name!r}, {n} run(s) from seed {summary['seed']}, {mode}",
              f"{'robot':6} {'mu (NEES)':>10} {'nu [m]':>8} {'paper nu':>9} {'ATE [m]':>8} "
              f"{'step ms med/p99':>16} {'paper tau':>10} {'landmarks':>9}"]
     for rid, r in summary["robots"].items():
@@ -125,6 +183,32 @@ def format_table(summary: dict, world: World) -> str:
     lo, hi = next(iter(summary["robots"].values()))["nees_band_95"]
     lines.append(f"mu: time-averaged NEES, 3 dof (ideal 3; 95 % chi2 band of a {n}-run average: "
                  f"[{lo:.2f}, {hi:.2f}]).  Paper tau: Matlab R2012 on an i7 Q720.")
+    return "\n".join(lines)
+
+
+def format_team(summary: dict) -> str:
+    lines = [f"{'robot':6} {'rendezvous':>10} {'sent [B]':>9} {'received [B]':>12} "
+             f"{'nu alone [m]':>12} {'nu team [m]':>11}"]
+    for rid, r in summary["robots"].items():
+        lines.append(f"{rid:6} {r['rendezvous']:10.1f} {r['bytes_sent']:9.0f} "
+                     f"{r['bytes_received']:12.0f} {r['single_robot']['map_error_m']:12.3f} "
+                     f"{r['map_error_m']:11.3f}")
+    ex = summary.get("exchange")
+    if ex:
+        lines.append(
+            f"per map exchange ({ex['count']} in all): {ex['entries_mean']:.1f} polynomials, "
+            f"{ex['polynomial_bytes_mean']:.0f} B (max {ex['polynomial_bytes_max']} B); raw range "
+            f"points since the last rendezvous {ex['raw_points_bytes_mean']:.0f} B "
+            f"(x{ex['raw_points_bytes_mean'] / ex['polynomial_bytes_mean']:.1f}); zlib occupancy "
+            f"grid, 5 cm cells {ex['grid_bytes_mean']:.0f} B "
+            f"(x{ex['grid_bytes_mean'] / ex['polynomial_bytes_mean']:.1f})")
+    for rid, r in summary["robots"].items():
+        c = r.get("common_part")
+        if c:
+            lines.append(
+                f"{rid}: map error on the boundary {rid} and {c['peer']} both saw: alone "
+                f"{c['map_error_m_single']:.3f} m, with the exchange {c['map_error_m_team']:.3f} m "
+                f"(better in {c['runs_better_with_team']}/{c['runs']} runs; paper Figs. 7-8)")
     return "\n".join(lines)
 
 

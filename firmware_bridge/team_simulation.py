@@ -1,0 +1,279 @@
+"""The paper's team experiment in one process: every robot its own filter and frame, the
+rendezvous exchange through an in-process link that encodes, counts and decodes every
+message exactly as the radio link would carry it.
+
+Per step: every robot moves and runs its filter step; then every pair checks mutual
+detection (range and line of sight, :mod:`mock_hw.detector`).  A rendezvous opens when two
+robots see each other and did not in the previous step (one exchange per contact):
+
+    j -> l  Hello(pose_j, P_j, d, alpha_jl)        l -> j  Hello(pose_l, P_l, d, alpha_lj)
+    j -> l  MapDelta(new/changed since last time)  l -> j  MapDelta(...)
+    each receiver: T = T_j,j0 T_l,j T_l,l0^-1, integrate, then Ack
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+from slam_core.team.baselines import occupancy_grid, occupancy_grid_bytes, raw_points_bytes
+
+from firmware_bridge.simulation import RobotRun, SimAgent
+from mock_hw.detector import DetectorModel, detect
+from mock_hw.world import World
+from slam_core.config import SlamConfig
+from slam_core.team import wire
+from slam_core.team.exchange import PeerLedger, integrate_map_delta, map_delta_entries, mark_sent
+from slam_core.team.transform import frame_transform
+
+
+@dataclass
+class LinkCounters:
+    bytes_sent: int = 0
+    bytes_received: int = 0
+    messages_sent: int = 0
+    messages_received: int = 0
+    rendezvous: int = 0
+
+
+class InProcessLink:
+    """Delivers team messages between robots as bytes, counting them."""
+
+    def __init__(self, robot_ids: list[str]) -> None:
+        self.counters = {rid: LinkCounters() for rid in robot_ids}
+
+    def send(self, sender: str, receiver: str, msg: wire.Message) -> wire.Message:
+        data = wire.encode(msg)
+        self.counters[sender].bytes_sent += len(data)
+        self.counters[sender].messages_sent += 1
+        self.counters[receiver].bytes_received += len(data)
+        self.counters[receiver].messages_received += 1
+        return wire.decode(data)
+
+
+@dataclass
+class Exchange:
+    """One direction of one rendezvous: ``sender``'s map delta to ``receiver``."""
+
+    step: int
+    sender: str
+    receiver: str
+    entries: int
+    delta_bytes: int
+    raw_points_bytes: int
+    grid_bytes: int
+    fitted: int
+    merged: int
+    created: int
+
+
+@dataclass
+class TeamRun:
+    seed: int
+    runs: dict[str, RobotRun]
+    counters: dict[str, LinkCounters]
+    exchanges: list[Exchange] = field(default_factory=list)
+
+
+def _hello(agent: SimAgent, peer: str, seq: int, det, model: DetectorModel) -> wire.Hello:
+    slam = agent.slam
+    return wire.Hello(sender_id=agent.robot_id, peer_id=peer, seq=seq, step=agent.k,
+                      time_s=agent.k * agent.world.period_s,
+                      pose=tuple(float(v) for v in slam.ekf.pose),
+                      pose_cov=wire.cov_to_upper(0.5 * (slam.ekf.pose_cov + slam.ekf.pose_cov.T)),
+                      range_m=det.range_m, bearing_rad=det.bearing_rad,
+                      range_std_m=model.range_std_m, bearing_std_rad=model.bearing_std_rad,
+                      wants_map=True)
+
+
+class TeamSimulation:
+    def __init__(self, world: World, seed: int, config: SlamConfig | None = None,
+                 exchange: bool = True, detector: DetectorModel | None = None,
+                 max_sag_m: float = 0.005) -> None:
+        self.world = world
+        self.seed = seed
+        self.exchange_enabled = exchange
+        self.detector = detector or DetectorModel(range_m=world.detection_range_m)
+        self.max_sag_m = max_sag_m
+        self.agents = {r.robot_id: SimAgent(world, r.robot_id, seed, config)
+                       for r in world.robots}
+        self.link = InProcessLink(list(self.agents))
+        self.ledgers: dict[tuple[str, str], PeerLedger] = {}
+        self.last_exchange_step: dict[tuple[str, str], int] = {}
+        self.in_contact: set[tuple[str, str]] = set()
+        self.exchanges: list[Exchange] = []
+        self._rng = np.random.default_rng([seed, 10_000])
+        self._seq = dict.fromkeys(self.agents, 0)
+
+    def next_seq(self, rid: str) -> int:
+        self._seq[rid] += 1
+        return self._seq[rid]
+
+    def run(self) -> TeamRun:
+        for _ in range(self.world.steps):
+            for agent in self.agents.values():
+                if not agent.done:
+                    agent.step()
+            if self.exchange_enabled:
+                self.check_rendezvous()
+        runs = {rid: a.finish() for rid, a in self.agents.items()}
+        return TeamRun(seed=self.seed, runs=runs, counters=self.link.counters,
+                       exchanges=self.exchanges)
+
+    def check_rendezvous(self) -> None:
+        for j, l in itertools.combinations(sorted(self.agents), 2):
+            a_j, a_l = self.agents[j], self.agents[l]
+            det_jl = detect(self.world, self.detector, a_j.robot.pose, a_l.robot.pose, self._rng)
+            det_lj = detect(self.world, self.detector, a_l.robot.pose, a_j.robot.pose, self._rng)
+            pair = (j, l)
+            if det_jl is None or det_lj is None:
+                self.in_contact.discard(pair)
+                continue
+            if pair not in self.in_contact:
+                self.rendezvous(a_j, a_l, det_jl, det_lj)
+            self.in_contact.add(pair)
+
+    def rendezvous(self, a_j: SimAgent, a_l: SimAgent, det_jl, det_lj) -> None:
+        link, model = self.link, self.detector
+        j, l = a_j.robot_id, a_l.robot_id
+        hello_j = link.send(j, l, _hello(a_j, l, self.next_seq(j), det_jl, model))
+        hello_l = link.send(l, j, _hello(a_l, j, self.next_seq(l), det_lj, model))
+        # both deltas are taken before either map changes
+        outgoing = []
+        for src, dst, hello_dst in ((a_l, a_j, hello_j), (a_j, a_l, hello_l)):
+            ledger = self.ledgers.setdefault((src.robot_id, dst.robot_id), PeerLedger())
+            entries, removed = map_delta_entries(src.slam, ledger)
+            delta = wire.MapDelta(sender_id=src.robot_id, seq=self.next_seq(src.robot_id),
+                                  rendezvous_id=hello_dst.seq, entries=entries, removed=removed)
+            outgoing.append((src, dst, ledger, delta))
+        for src, dst, ledger, delta in outgoing:
+            self.deliver(src, dst, ledger, delta, hello_src=hello_l if src is a_l else hello_j,
+                         hello_dst=hello_j if src is a_l else hello_l)
+        for agent in (a_j, a_l):
+            self.link.counters[agent.robot_id].rendezvous += 1
+            agent.record()
+
+    def deliver(self, src: SimAgent, dst: SimAgent, ledger: PeerLedger, delta: wire.MapDelta,
+                hello_src: wire.Hello, hello_dst: wire.Hello) -> None:
+        size = len(wire.encode(delta))
+        received = self.link.send(src.robot_id, dst.robot_id, delta)
+        slam = dst.slam
+        transform = frame_transform(
+            slam.ekf.pose.copy(), np.array(hello_src.pose), hello_dst.range_m,
+            hello_dst.bearing_rad, hello_src.bearing_rad, slam.ekf.pose_cov.copy(),
+            hello_src.pose_cov_matrix(), self.detector.covariance())
+        report = integrate_map_delta(slam, received, transform, hello_src.pose_cov_matrix(),
+                                     self.detector.covariance(), max_sag_m=self.max_sag_m)
+        ack = wire.Ack(sender_id=dst.robot_id, acked_seq=received.seq,
+                       applied=min(report.received, wire.MAX_APPLIED))
+        self.link.send(dst.robot_id, src.robot_id, ack)
+        mark_sent(ledger, delta.entries, delta.removed)
+        key = (src.robot_id, dst.robot_id)
+        since = self.last_exchange_step.get(key, 0)
+        self.last_exchange_step[key] = src.k
+        n_points = int(np.count_nonzero(np.isfinite(src.ranges[since:src.k])))
+        grid = occupancy_grid(src.est_poses[1:src.k + 1], src.ranges[:src.k],
+                              np.array(src.slam.config.sensor_poses),
+                              max_range_m=src.slam.config.max_range_m)
+        self.exchanges.append(Exchange(
+            step=src.k, sender=src.robot_id, receiver=dst.robot_id, entries=len(delta.entries),
+            delta_bytes=size, raw_points_bytes=raw_points_bytes(n_points),
+            grid_bytes=occupancy_grid_bytes(grid[0]), fitted=report.fitted,
+            merged=report.merged, created=report.created))
+
+
+def run_team(world: World, seed: int, config: SlamConfig | None = None,
+             exchange: bool = True) -> TeamRun:
+    return TeamSimulation(world, seed, config, exchange=exchange).run()
+
+
+def common_part_error(run: RobotRun, world: World, hits_a: np.ndarray, hits_b: np.ndarray,
+                      near_m: float = 0.1) -> float:
+    """nu restricted to the boundary both robots observed.
+
+    The boundary is sampled every 1 cm; a sample counts as *seen by both* when a true ray
+    hit of each robot lies within ``near_m`` of it.  A map point belongs to the common part
+    when its nearest boundary sample is seen by both; the result is the mean distance of
+    those map points to the boundary (nan when there are none).
+    """
+    from slam_core.geometry import transform_points
+    from slam_core.polynomial import sample_arclength
+
+    boundary = np.vstack([_densify(line, 0.01) for line in world.sample_boundary()])
+    seen = np.ones(len(boundary), bool)
+    for hits in (hits_a, hits_b):
+        pts = hits.reshape(-1, 2)
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        if not len(pts):
+            return float("nan")
+        d, _ = cKDTree(pts).query(boundary)
+        seen &= d <= near_m
+    if not seen.any():
+        return float("nan")
+    tree = cKDTree(boundary)
+    errors = []
+    for entry in run.map:
+        c = np.asarray(entry["coefficients"])
+        axis = 0 if entry["axis"] == "x1" else 1
+        pts = transform_points(run.true_start_pose, sample_arclength(
+            axis, entry["xi_ref"], c[:-1], c[-1], tuple(entry["domain"]), 0.01))
+        d, idx = tree.query(pts)
+        errors.append(d[seen[idx]])
+    errors = np.concatenate(errors) if errors else np.empty(0)
+    return float(errors.mean()) if len(errors) else float("nan")
+
+
+def _densify(line: np.ndarray, step_m: float) -> np.ndarray:
+    out = [line[:1]]
+    for a, b in zip(line[:-1], line[1:], strict=True):
+        n = max(1, int(np.ceil(np.hypot(*(b - a)) / step_m)))
+        t = np.linspace(0, 1, n + 1)[1:, None]
+        out.append(a + t * (b - a))
+    return np.vstack(out)
+
+
+@dataclass
+class TeamJob:
+    """A team run and, for comparison, every robot alone, from the same seed."""
+
+    team: TeamRun
+    single: dict[str, RobotRun]
+    common_error: dict[str, dict[str, float]]
+    """robot -> {"team", "single"}: nu on the boundary part it and its rendezvous peer saw."""
+
+
+def run_team_job(job: tuple[World, int, SlamConfig | None]) -> TeamJob:
+    world, seed, config = job
+    team = run_team(world, seed, config, exchange=True)
+    single = {rid: a_run for rid, a_run in run_team(world, seed, config, exchange=False)
+              .runs.items()}
+    common: dict[str, dict[str, float]] = {}
+    peers: dict[str, set[str]] = {}
+    for ex in team.exchanges:
+        peers.setdefault(ex.receiver, set()).add(ex.sender)
+    for rid, others in peers.items():
+        for other in sorted(others)[:1]:
+            hits_a, hits_b = single[rid].hits_world, single[other].hits_world
+            common[rid] = {
+                "peer": other,
+                "team": common_part_error(team.runs[rid], world, hits_a, hits_b),
+                "single": common_part_error(single[rid], world, hits_a, hits_b),
+            }
+    return TeamJob(team=team, single=single, common_error=common)
+
+
+def run_team_jobs(world: World, seeds: range, config: SlamConfig | None = None,
+                  workers: int | None = None):
+    """Team jobs over all cores; yields :class:`TeamJob` in seed order."""
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    jobs = [(world, s, config) for s in seeds]
+    workers = workers or os.cpu_count() or 1
+    if workers == 1 or len(jobs) == 1:
+        yield from map(run_team_job, jobs)
+        return
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        yield from pool.map(run_team_job, jobs)
