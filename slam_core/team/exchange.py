@@ -100,7 +100,8 @@ def _candidates(entry: PolyEntry, transform: FrameTransform, rest_cov: np.ndarra
     # direction in which l's c0 moves its curve, in l's frame
     e_vl = np.zeros(2)
     e_vl[1 - entry.axis] = 1.0
-    for fit in fit_polyline(chain_j, degree=degree, noise_std_m=noise_std_m):
+    for fit in fit_polyline(chain_j, degree=degree, noise_std_m=noise_std_m,
+                            chain_sag_m=max_sag_m):
         ref_j = np.empty(2)
         ref_j[fit.axis], ref_j[1 - fit.axis] = fit.xi_ref, fit.c0
         ref_l = transform_inverse_point(transform, ref_j)

@@ -125,6 +125,15 @@ def _piece_sag(coef: tuple[float, ...], der: tuple[float, ...], der2: tuple[floa
     return e_max / math.sqrt(1.0 + s * s)
 
 
+def _on_chords(tau: np.ndarray, t: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Points of the chain ``pts`` (K, 2) at chord-length parameters ``tau`` (any shape).
+
+    ``t`` (K,) is the chord-length parameter of the vertices.  Returns shape ``(*tau.shape,
+    2)``, metres.
+    """
+    return np.stack([np.interp(tau, t, pts[:, 0]), np.interp(tau, t, pts[:, 1])], axis=-1)
+
+
 def polynomial_to_polyline(axis: int, xi_ref: float, shape: np.ndarray, c0: float,
                            domain: tuple[float, float], max_sag_m: float = 0.005) -> np.ndarray:
     """Vertices of a chain on the landmark curve whose distance to it is ≤ ``max_sag_m``.
@@ -206,9 +215,9 @@ def polynomial_to_polyline(axis: int, xi_ref: float, shape: np.ndarray, c0: floa
     return out
 
 
-def fit_polyline(vertices: np.ndarray, degree: int = 3, max_rms_m: float = 0.005,
-                 noise_std_m: float = 0.0, *, step_m: float = 0.01, min_length_m: float = 0.1,
-                 smooth: bool = True) -> list[PolyFit]:
+def fit_polyline(vertices: np.ndarray, degree: int = 3, max_rms_m: float = 0.002,
+                 noise_std_m: float = 0.0, *, chain_sag_m: float | None = 0.005,
+                 step_m: float = 0.01, min_length_m: float = 0.1) -> list[PolyFit]:
     """Polynomials (``fit_polynomial``, principal variate axis) covering a chain.
 
     The chain is resampled every ``step_m`` of arc length and fitted; a fit is split at the
@@ -217,13 +226,24 @@ def fit_polyline(vertices: np.ndarray, degree: int = 3, max_rms_m: float = 0.005
     exceeds ``max_rms_m`` and the piece is longer than ``min_length_m``.  Neighbouring
     pieces share the split vertex, so the domains of the returned fits cover the chain.
 
-    With ``smooth`` (the default) the samples are taken on the chord-length-parametrised
-    cubic spline through the vertices instead of on the chords.  The vertices of a chain
-    from :func:`polynomial_to_polyline` lie on a smooth curve while its chords all sit on
-    the concave side of it, by up to the sag; fitting the chords would shift the refit
-    inwards by about two thirds of the sag, the spline removes that bias.  The spline is
-    equivariant under rigid transforms, so it does not matter which frame the vertices are
-    in.  Use ``smooth=False`` for a chain with real corners.
+    Where the samples are taken: the vertices of a chain from
+    :func:`polynomial_to_polyline` lie on a smooth curve, but its chords all sit on the
+    concave side of it, by up to the sag; fitting the chords shifts the refit inwards by
+    about two thirds of the sag.  With ``chain_sag_m`` given (the default), the samples are
+    instead taken on the chord-length-parametrised cubic spline through the vertices, which
+    follows the curve between them.  Where the vertices are sparse (an S-bend spanned by
+    three or four of them) the spline can bulge further from a chord than the curve can;
+    the curve lies within ``chain_sag_m`` of the chain, so the spline's offset from each
+    chord is scaled down, span by span, to at most ``chain_sag_m``.  Both the spline and
+    the chain are equivariant under rigid transforms: the frame of the vertices does not
+    matter.  ``chain_sag_m=None`` samples the chords (a chain with real corners).
+
+    Accuracy, measured on 1 000 random cubics (slope ≤ 1, domains 0.1–3 m) under random
+    rigid transforms (``tests/test_team_polyline.py``): with the defaults (5 mm chain, 2 mm
+    RMS) every refit lies within 8.8 mm of the true curve and covers it to 8.8 mm (99 % of
+    cases within 7.6 mm), 1.7 fits per landmark on average; with a 2 mm chain and 1 mm RMS,
+    within 4.4 mm, 2.0 fits.  The worst points are at the fits' ends.  With a 1 cm RMS
+    bound the worst refit is 4 cm off (99 %: 3.4 cm), above the 2 cm range noise.
 
     Parameters
     ----------
@@ -236,14 +256,15 @@ def fit_polyline(vertices: np.ndarray, degree: int = 3, max_rms_m: float = 0.005
         Largest accepted RMS residual (along the dependent axis) of one fit, metres.
     noise_std_m : float
         Standard deviation of the vertices' own position noise, metres; see ``c0_var``.
+    chain_sag_m : float or None
+        The sag bound the chain was built with, metres: sample the interpolating spline,
+        its offset from each chord limited to this; ``None``: sample the chords.
     step_m : float
         Arc-length spacing of the samples, metres (at least ``2 degree + 2`` samples per
         fit).
     min_length_m : float
         Pieces of at most this arc length are not split for a poor RMS (they still are
         when they fold back), metres.
-    smooth : bool
-        Sample the interpolating spline rather than the chords (see above).
 
     Returns
     -------
@@ -264,6 +285,8 @@ def fit_polyline(vertices: np.ndarray, degree: int = 3, max_rms_m: float = 0.005
             raise ValueError(f"{name} must be positive and finite, got {value!r}")
     if not (math.isfinite(noise_std_m) and noise_std_m >= 0.0):
         raise ValueError(f"noise_std_m must be >= 0 and finite, got {noise_std_m!r}")
+    if chain_sag_m is not None and not (math.isfinite(chain_sag_m) and chain_sag_m > 0.0):
+        raise ValueError(f"chain_sag_m must be positive and finite or None, got {chain_sag_m!r}")
     if not min_length_m >= 0.0:
         raise ValueError(f"min_length_m must be >= 0, got {min_length_m!r}")
     if len(pts) >= 2:
@@ -274,18 +297,30 @@ def fit_polyline(vertices: np.ndarray, degree: int = 3, max_rms_m: float = 0.005
 
     # chord-length parameter t_k of vertex k, metres
     t = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
-    spline = CubicSpline(t, pts, axis=0) if smooth and len(pts) >= 3 else None
+    n_span = len(pts) - 1
+    spline = CubicSpline(t, pts, axis=0) if chain_sag_m is not None and n_span >= 2 else None
+    if spline is not None:
+        # per span k, the factor f_k that keeps |f_k (S(τ) − C(τ))| ≤ chain_sag_m, with S the
+        # spline and C the chord, checked on 17 points per span
+        frac = np.linspace(0.0, 1.0, 17)
+        tau = t[:-1, None] + np.diff(t)[:, None] * frac
+        bulge = np.hypot(*(spline(tau) - _on_chords(tau, t, pts)).transpose(2, 0, 1)).max(axis=1)
+        factor = np.minimum(1.0, chain_sag_m / np.maximum(bulge, np.finfo(float).tiny))
     min_samples = 2 * degree + 2
 
-    def chord_samples(t_a: float, t_b: float, n: int) -> np.ndarray:
+    def samples_between(t_a: float, t_b: float, n: int, chords: bool) -> np.ndarray:
         tt = np.linspace(t_a, t_b, n)
-        return np.stack([np.interp(tt, t, pts[:, 0]), np.interp(tt, t, pts[:, 1])], axis=1)
+        on_chain = _on_chords(tt, t, pts)
+        if spline is None or chords:
+            return on_chain
+        span = np.clip(np.searchsorted(t, tt, side="right") - 1, 0, n_span - 1)
+        # p = C(τ) + f_k (S(τ) − C(τ))
+        return on_chain + factor[span, None] * (spline(tt) - on_chain)
 
     def fit_piece(i: int, j: int) -> list[PolyFit]:
         length = float(t[j] - t[i])
         n = max(math.ceil(length / step_m) + 1, min_samples)
-        samples = (spline(np.linspace(t[i], t[j], n)) if spline is not None
-                   else chord_samples(t[i], t[j], n))
+        samples = samples_between(t[i], t[j], n, chords=False)
         fit = fit_polynomial(samples, np.ones(n), degree, axis=None, noise_std_m=noise_std_m)
         du = np.diff(samples[:, fit.axis])
         folded = not (np.all(du > 0.0) or np.all(du < 0.0))
@@ -294,7 +329,7 @@ def fit_polyline(vertices: np.ndarray, degree: int = 3, max_rms_m: float = 0.005
             return fit_piece(i, mid) + fit_piece(mid, j)
         if folded:
             # one segment whose spline piece folds: its chord never does
-            samples = chord_samples(t[i], t[j], n)
+            samples = samples_between(t[i], t[j], n, chords=True)
             fit = fit_polynomial(samples, np.ones(n), degree, axis=None,
                                  noise_std_m=noise_std_m)
         return [replace(fit, c0_var=fit.rms_m**2 + noise_std_m**2)]
