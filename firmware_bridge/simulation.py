@@ -46,6 +46,8 @@ class RobotRun:
     map_error_m: float = field(init=False)
     map_errors_m: np.ndarray = field(init=False)
     ate_rmse_m: float = field(init=False)
+    coverage: float = field(init=False)
+    """Fraction of the true boundary within 5 cm of the map."""
     diverged_steps: int = 0
     map_full_events: int = 0
     updates: int = 0
@@ -56,9 +58,12 @@ class RobotRun:
         self.nees = np.array([metrics.pose_nees(t, e, c) for t, e, c in
                               zip(self.true_poses, self.est_poses, self.pose_covs, strict=True)])
         self.ate_rmse_m = metrics.ate_rmse(self.true_poses, self.est_poses)
+        to_world = lambda pts: transform_points(self.true_start_pose, pts)  # noqa: E731
         self.map_error_m, self.map_errors_m = metrics.map_error(
-            self.map, world.distance_to_boundary,
-            lambda pts: transform_points(self.true_start_pose, pts))
+            self.map, world.distance_to_boundary, to_world)
+        pts = metrics.map_points(self.map, to_world)
+        self.coverage = metrics.coverage(np.vstack(pts) if pts else np.empty((0, 2)),
+                                         world.boundary_points())
 
     def summary(self) -> dict:
         return {
@@ -68,6 +73,7 @@ class RobotRun:
             "step_ms_median": float(np.median(self.step_s) * 1e3),
             "step_ms_p99": float(np.percentile(self.step_s, 99) * 1e3),
             "landmarks": int(self.landmarks[-1]),
+            "coverage": self.coverage,
             "diverged_steps": self.diverged_steps,
             "true_start_pose": [float(v) for v in self.true_start_pose],
         }

@@ -18,13 +18,15 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
-from slam_core.team.baselines import occupancy_grid, occupancy_grid_bytes, raw_points_bytes
 
 from firmware_bridge.simulation import RobotRun, SimAgent
 from mock_hw.detector import DetectorModel, detect
 from mock_hw.world import World
+from slam_core import metrics
 from slam_core.config import SlamConfig
+from slam_core.geometry import transform_points
 from slam_core.team import wire
+from slam_core.team.baselines import occupancy_grid, occupancy_grid_bytes, raw_points_bytes
 from slam_core.team.exchange import PeerLedger, integrate_map_delta, map_delta_entries, mark_sent
 from slam_core.team.transform import frame_transform
 
@@ -189,49 +191,34 @@ def run_team(world: World, seed: int, config: SlamConfig | None = None,
     return TeamSimulation(world, seed, config, exchange=exchange).run()
 
 
-def common_part_error(run: RobotRun, world: World, hits_a: np.ndarray, hits_b: np.ndarray,
-                      near_m: float = 0.1) -> float:
-    """nu restricted to the boundary both robots observed.
+def common_part_scores(run: RobotRun, world: World, hits_a: np.ndarray, hits_b: np.ndarray,
+                       near_m: float = 0.1, within_m: float = 0.05) -> tuple[float, float]:
+    """(nu, coverage) restricted to the boundary both robots observed.
 
     The boundary is sampled every 1 cm; a sample counts as *seen by both* when a true ray
-    hit of each robot lies within ``near_m`` of it.  A map point belongs to the common part
-    when its nearest boundary sample is seen by both; the result is the mean distance of
-    those map points to the boundary (nan when there are none).
+    hit of each robot lies within ``near_m`` of it.  nu: mean distance to the boundary of
+    the map points whose nearest boundary sample is seen by both (nan when none);
+    coverage: fraction of the seen-by-both samples with a map point within ``within_m``.
     """
-    from slam_core.geometry import transform_points
-    from slam_core.polynomial import sample_arclength
-
-    boundary = np.vstack([_densify(line, 0.01) for line in world.sample_boundary()])
+    boundary = world.boundary_points(0.01)
     seen = np.ones(len(boundary), bool)
     for hits in (hits_a, hits_b):
         pts = hits.reshape(-1, 2)
         pts = pts[np.all(np.isfinite(pts), axis=1)]
         if not len(pts):
-            return float("nan")
+            return float("nan"), float("nan")
         d, _ = cKDTree(pts).query(boundary)
         seen &= d <= near_m
     if not seen.any():
-        return float("nan")
-    tree = cKDTree(boundary)
-    errors = []
-    for entry in run.map:
-        c = np.asarray(entry["coefficients"])
-        axis = 0 if entry["axis"] == "x1" else 1
-        pts = transform_points(run.true_start_pose, sample_arclength(
-            axis, entry["xi_ref"], c[:-1], c[-1], tuple(entry["domain"]), 0.01))
-        d, idx = tree.query(pts)
-        errors.append(d[seen[idx]])
-    errors = np.concatenate(errors) if errors else np.empty(0)
-    return float(errors.mean()) if len(errors) else float("nan")
-
-
-def _densify(line: np.ndarray, step_m: float) -> np.ndarray:
-    out = [line[:1]]
-    for a, b in zip(line[:-1], line[1:], strict=True):
-        n = max(1, int(np.ceil(np.hypot(*(b - a)) / step_m)))
-        t = np.linspace(0, 1, n + 1)[1:, None]
-        out.append(a + t * (b - a))
-    return np.vstack(out)
+        return float("nan"), float("nan")
+    pts = metrics.map_points(run.map, lambda p: transform_points(run.true_start_pose, p))
+    pts = np.vstack(pts) if pts else np.empty((0, 2))
+    if not len(pts):
+        return float("nan"), 0.0
+    d, idx = cKDTree(boundary).query(pts)
+    on_common = seen[idx]
+    nu = float(d[on_common].mean()) if on_common.any() else float("nan")
+    return nu, metrics.coverage(pts, boundary[seen], within_m)
 
 
 @dataclass
@@ -256,11 +243,10 @@ def run_team_job(job: tuple[World, int, SlamConfig | None]) -> TeamJob:
     for rid, others in peers.items():
         for other in sorted(others)[:1]:
             hits_a, hits_b = single[rid].hits_world, single[other].hits_world
-            common[rid] = {
-                "peer": other,
-                "team": common_part_error(team.runs[rid], world, hits_a, hits_b),
-                "single": common_part_error(single[rid], world, hits_a, hits_b),
-            }
+            nu_team, cov_team = common_part_scores(team.runs[rid], world, hits_a, hits_b)
+            nu_single, cov_single = common_part_scores(single[rid], world, hits_a, hits_b)
+            common[rid] = {"peer": other, "team": nu_team, "single": nu_single,
+                           "coverage_team": cov_team, "coverage_single": cov_single}
     return TeamJob(team=team, single=single, common_error=common)
 
 

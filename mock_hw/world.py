@@ -159,6 +159,16 @@ class World:
             best = np.minimum(best, d.min(axis=1))
         return best
 
+    def boundary_points(self, spacing_m: float = 0.01) -> np.ndarray:
+        """Points every ~``spacing_m`` along all boundaries, shape (N, 2)."""
+        out = []
+        for line in self.sample_boundary(spacing_m):
+            for a, b in zip(line[:-1], line[1:], strict=True):
+                n = max(1, int(math.ceil(float(np.hypot(*(b - a))) / spacing_m)))
+                out.append(a + np.linspace(0.0, 1.0, n, endpoint=False)[:, None] * (b - a))
+            out.append(line[-1:])
+        return np.vstack(out) if out else np.empty((0, 2))
+
     def sample_boundary(self, spacing_m: float = 0.01) -> list[np.ndarray]:
         """Polylines (each (K, 2)) tracing every boundary primitive, for plots."""
         lines = [seg.reshape(2, 2) for seg in self.segments]

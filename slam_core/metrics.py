@@ -6,6 +6,7 @@ from collections.abc import Callable
 
 import numpy as np
 from scipy import stats
+from scipy.spatial import cKDTree
 
 from slam_core.geometry import wrap_angle
 from slam_core.polynomial import sample_arclength
@@ -32,6 +33,28 @@ def ate_rmse(true_xy: np.ndarray, est_xy: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(d * d, axis=1))))
 
 
+def map_points(polynomials: list[dict], to_world: Callable[[np.ndarray], np.ndarray],
+               step_m: float = MAP_SAMPLE_STEP_M) -> list[np.ndarray]:
+    """Points every ``step_m`` of arc length on each map-export polynomial, world frame."""
+    out = []
+    for entry in polynomials:
+        coeffs = np.asarray(entry["coefficients"], float)
+        axis = 0 if entry["axis"] == "x1" else 1
+        out.append(to_world(sample_arclength(axis, entry["xi_ref"], coeffs[:-1], coeffs[-1],
+                                             tuple(entry["domain"]), step_m)))
+    return out
+
+
+def coverage(map_pts: np.ndarray, boundary_pts: np.ndarray, within_m: float = 0.05) -> float:
+    """Fraction of the true boundary points with a map point within ``within_m``."""
+    if not len(boundary_pts):
+        return float("nan")
+    if not len(map_pts):
+        return 0.0
+    d, _ = cKDTree(map_pts).query(boundary_pts, distance_upper_bound=within_m)
+    return float(np.mean(np.isfinite(d)))
+
+
 def map_error(polynomials: list[dict], distance_to_boundary: Callable[[np.ndarray], np.ndarray],
               to_world: Callable[[np.ndarray], np.ndarray]) -> tuple[float, np.ndarray]:
     """nu: points every 0.01 m of arc length on each mapped polynomial, distance to the
@@ -40,12 +63,7 @@ def map_error(polynomials: list[dict], distance_to_boundary: Callable[[np.ndarra
     ``polynomials`` are map-export entries (robot frame); ``to_world`` maps (N, 2) robot-
     frame points into the world frame.  Returns (nu, per-polynomial means).
     """
-    per_poly = []
-    for entry in polynomials:
-        coeffs = np.asarray(entry["coefficients"], float)
-        axis = 0 if entry["axis"] == "x1" else 1
-        pts = sample_arclength(axis, entry["xi_ref"], coeffs[:-1], coeffs[-1],
-                               tuple(entry["domain"]), MAP_SAMPLE_STEP_M)
-        per_poly.append(float(np.mean(distance_to_boundary(to_world(pts)))))
+    per_poly = [float(np.mean(distance_to_boundary(pts)))
+                for pts in map_points(polynomials, to_world)]
     arr = np.array(per_poly)
     return (float(arr.mean()) if len(arr) else float("nan")), arr

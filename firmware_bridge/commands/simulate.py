@@ -110,8 +110,8 @@ def run_team_mode(args: argparse.Namespace, world: World, config: SlamConfig,
         rob["bytes_sent"] = float(np.mean([c.bytes_sent for c in counters]))
         rob["bytes_received"] = float(np.mean([c.bytes_received for c in counters]))
         rob["rendezvous"] = float(np.mean([c.rendezvous for c in counters]))
-        rob["single_robot"] = {k: alone["robots"][rid][k]
-                               for k in ("nees_mean", "map_error_m", "ate_rmse_m", "landmarks")}
+        rob["single_robot"] = {k: alone["robots"][rid][k] for k in
+                               ("nees_mean", "map_error_m", "ate_rmse_m", "landmarks", "coverage")}
         common = [j.common_error[rid] for j in jobs if rid in j.common_error]
         if common:
             rob["common_part"] = {
@@ -119,6 +119,8 @@ def run_team_mode(args: argparse.Namespace, world: World, config: SlamConfig,
                 "map_error_m_team": float(np.nanmean([c["team"] for c in common])),
                 "map_error_m_single": float(np.nanmean([c["single"] for c in common])),
                 "runs_better_with_team": int(sum(c["team"] < c["single"] for c in common)),
+                "coverage_team": float(np.nanmean([c["coverage_team"] for c in common])),
+                "coverage_single": float(np.nanmean([c["coverage_single"] for c in common])),
                 "runs": len(common),
             }
     exchanges = [ex for j in jobs for ex in j.team.exchanges]
@@ -152,6 +154,7 @@ def summarize(runs: dict[str, list[RobotRun]], n_runs: int, seed: int) -> dict:
             "step_ms_median": float(np.median(steps) * 1e3),
             "step_ms_p99": float(np.percentile(steps, 99) * 1e3),
             "landmarks": float(np.mean([p["landmarks"] for p in per])),
+            "coverage": float(np.mean([p["coverage"] for p in per])),
             "diverged_runs": int(sum(p["diverged_steps"] > 0 for p in per)),
             "nees_band_95": list(metrics.nees_band(3, nees_all.shape[0])),
             "anees_in_band_fraction": _anees_in_band(nees_all),
@@ -188,11 +191,12 @@ def format_table(summary: dict, world: World, mode: str) -> str:
 
 def format_team(summary: dict) -> str:
     lines = [f"{'robot':6} {'rendezvous':>10} {'sent [B]':>9} {'received [B]':>12} "
-             f"{'nu alone [m]':>12} {'nu team [m]':>11}"]
+             f"{'nu alone/team [m]':>18} {'coverage alone/team':>20}"]
     for rid, r in summary["robots"].items():
+        alone = r["single_robot"]
         lines.append(f"{rid:6} {r['rendezvous']:10.1f} {r['bytes_sent']:9.0f} "
-                     f"{r['bytes_received']:12.0f} {r['single_robot']['map_error_m']:12.3f} "
-                     f"{r['map_error_m']:11.3f}")
+                     f"{r['bytes_received']:12.0f} {alone['map_error_m']:9.3f}/{r['map_error_m']:<8.3f}"
+                     f" {alone['coverage'] * 100:11.0f}%/{r['coverage'] * 100:.0f}%")
     ex = summary.get("exchange")
     if ex:
         lines.append(
@@ -206,9 +210,11 @@ def format_team(summary: dict) -> str:
         c = r.get("common_part")
         if c:
             lines.append(
-                f"{rid}: map error on the boundary {rid} and {c['peer']} both saw: alone "
+                f"{rid}: on the boundary {rid} and {c['peer']} both saw: map error alone "
                 f"{c['map_error_m_single']:.3f} m, with the exchange {c['map_error_m_team']:.3f} m "
-                f"(better in {c['runs_better_with_team']}/{c['runs']} runs; paper Figs. 7-8)")
+                f"(lower in {c['runs_better_with_team']}/{c['runs']} runs); coverage alone "
+                f"{c['coverage_single'] * 100:.0f}%, with the exchange {c['coverage_team'] * 100:.0f}%"
+                f" (paper Figs. 7-8)")
     return "\n".join(lines)
 
 

@@ -1,0 +1,51 @@
+"""The paper's team experiment in one process: rendezvous, bytes, maps."""
+
+import numpy as np
+import pytest
+
+from firmware_bridge.team_simulation import TeamSimulation, run_team_job
+from mock_hw.world import load_world
+
+
+@pytest.fixture(scope="module")
+def jobs():
+    world = load_world()
+    return [run_team_job((world, seed, None)) for seed in range(3)]
+
+
+def test_r2_and_r3_meet_once_and_r1_never(jobs):
+    for job in jobs:
+        c = job.team.counters
+        assert (c["r1"].rendezvous, c["r2"].rendezvous, c["r3"].rendezvous) == (0, 1, 1)
+        assert c["r1"].bytes_sent == c["r1"].bytes_received == 0
+
+
+def test_bytes_are_counted_on_both_ends_and_exchanges_are_small(jobs):
+    for job in jobs:
+        c = job.team.counters
+        assert c["r2"].bytes_sent == c["r3"].bytes_received > 0
+        assert c["r3"].bytes_sent == c["r2"].bytes_received > 0
+        for ex in job.team.exchanges:
+            assert ex.delta_bytes <= 2048
+            assert ex.raw_points_bytes > 4 * ex.delta_bytes
+            assert ex.entries > 0 and ex.fitted > 0
+
+
+def test_exchange_grows_the_map_without_ruining_it(jobs):
+    for rid in ("r2", "r3"):
+        team_cov = np.mean([j.team.runs[rid].coverage for j in jobs])
+        alone_cov = np.mean([j.single[rid].coverage for j in jobs])
+        assert team_cov > alone_cov + 0.05, rid
+        assert np.mean([j.team.runs[rid].map_error_m for j in jobs]) < 0.05, rid
+    # r1 meets no one: its team run is its single run
+    for job in jobs:
+        np.testing.assert_array_equal(job.team.runs["r1"].est_poses,
+                                      job.single["r1"].est_poses)
+
+
+def test_team_run_is_deterministic():
+    world = load_world()
+    a = TeamSimulation(world, 5).run()
+    b = TeamSimulation(world, 5).run()
+    assert a.runs["r3"].map == b.runs["r3"].map
+    assert a.counters["r3"].bytes_sent == b.counters["r3"].bytes_sent
