@@ -66,6 +66,9 @@ class Exchange:
     delta_bytes: int
     raw_points_bytes: int
     grid_bytes: int
+    """zlib'ed ternary (unknown/free/occupied) 5 cm grid of the sender's mapped area."""
+    grid_probability_bytes: int
+    """zlib'ed int8 occupancy-probability 5 cm grid (ROS OccupancyGrid style)."""
     fitted: int
     merged: int
     created: int
@@ -176,13 +179,15 @@ class TeamSimulation:
         since = self.last_exchange_step.get(key, 0)
         self.last_exchange_step[key] = src.k
         n_points = int(np.count_nonzero(np.isfinite(src.ranges[since:src.k])))
-        grid = occupancy_grid(src.est_poses[1:src.k + 1], src.ranges[:src.k],
-                              np.array(src.slam.config.sensor_poses),
-                              max_range_m=src.slam.config.max_range_m)
+        grids = [occupancy_grid(src.est_poses[1:src.k + 1], src.ranges[:src.k],
+                                np.array(src.slam.config.sensor_poses),
+                                max_range_m=src.slam.config.max_range_m, kind=kind)[0]
+                 for kind in ("ternary", "probability")]
         self.exchanges.append(Exchange(
             step=src.k, sender=src.robot_id, receiver=dst.robot_id, entries=len(delta.entries),
             delta_bytes=size, raw_points_bytes=raw_points_bytes(n_points),
-            grid_bytes=occupancy_grid_bytes(grid[0]), fitted=report.fitted,
+            grid_bytes=occupancy_grid_bytes(grids[0]),
+            grid_probability_bytes=occupancy_grid_bytes(grids[1]), fitted=report.fitted,
             merged=report.merged, created=report.created))
 
 

@@ -200,3 +200,33 @@ def test_occupancy_grid_rejects_bad_input():
         occupancy_grid(poses, np.ones((2, 1)), sensors, cell_m=0.0)
     with pytest.raises(ValueError):
         occupancy_grid(np.zeros((0, 3)), np.ones((0, 1)), sensors)
+
+
+def test_probability_grid_marks_walls_likely_and_inside_unlikely():
+    from mock_hw.robot import SimulatedRobot
+    from mock_hw.world import parse_world
+    from slam_core import khepera3
+    from slam_core.team.baselines import UNKNOWN, occupancy_grid, occupancy_grid_bytes
+
+    world = parse_world("[[boundaries]]\ntype = 'polyline'\n"
+                        "points = [[0, 0], [3, 0], [3, 3], [0, 3]]\nclosed = true\n")
+    robot = SimulatedRobot(world, np.array([1.5, 1.5, 0.0]), np.random.default_rng(0))
+    poses, ranges = [], []
+    robot.set_velocity(0.0, 0.3)
+    for _ in range(40):
+        robot.advance(1.0)
+        poses.append(robot.pose.copy())
+        ranges.append(robot.ranges())
+    sensors = np.array(khepera3.ULTRASOUND_POSES)
+    prob, origin = occupancy_grid(np.array(poses), np.array(ranges), sensors, kind="probability")
+    tern, _ = occupancy_grid(np.array(poses), np.array(ranges), sensors, kind="ternary")
+    assert prob.shape == tern.shape
+    known = prob != UNKNOWN
+    assert np.array_equal(known, tern != UNKNOWN)
+    centre = ((np.array([1.5, 1.5]) - origin) / 0.05).astype(int)[::-1]
+    assert prob[tuple(centre)] < 20
+    rows, cols = np.nonzero(known & (prob >= 60))
+    pts = origin + (np.stack([cols, rows], 1) + 0.5) * 0.05
+    assert len(pts) > 20
+    assert np.all(world.distance_to_boundary(pts) < 0.15)
+    assert occupancy_grid_bytes(prob) >= occupancy_grid_bytes(tern)

@@ -132,6 +132,8 @@ def run_team_mode(args: argparse.Namespace, world: World, config: SlamConfig,
             "polynomial_bytes_max": int(max(e.delta_bytes for e in exchanges)),
             "raw_points_bytes_mean": float(np.mean([e.raw_points_bytes for e in exchanges])),
             "grid_bytes_mean": float(np.mean([e.grid_bytes for e in exchanges])),
+            "grid_probability_bytes_mean": float(np.mean([e.grid_probability_bytes
+                                                          for e in exchanges])),
         }
     print(format_table(summary, world, "team exchange on"))
     print(format_team(summary))
@@ -203,9 +205,11 @@ def format_team(summary: dict) -> str:
             f"per map exchange ({ex['count']} in all): {ex['entries_mean']:.1f} polynomials, "
             f"{ex['polynomial_bytes_mean']:.0f} B (max {ex['polynomial_bytes_max']} B); raw range "
             f"points since the last rendezvous {ex['raw_points_bytes_mean']:.0f} B "
-            f"(x{ex['raw_points_bytes_mean'] / ex['polynomial_bytes_mean']:.1f}); zlib occupancy "
-            f"grid, 5 cm cells {ex['grid_bytes_mean']:.0f} B "
-            f"(x{ex['grid_bytes_mean'] / ex['polynomial_bytes_mean']:.1f})")
+            f"(x{ex['raw_points_bytes_mean'] / ex['polynomial_bytes_mean']:.1f}); zlib'ed 5 cm "
+            f"occupancy grid of the sender's mapped area: ternary {ex['grid_bytes_mean']:.0f} B "
+            f"(x{ex['grid_bytes_mean'] / ex['polynomial_bytes_mean']:.1f}), int8 probability "
+            f"{ex['grid_probability_bytes_mean']:.0f} B "
+            f"(x{ex['grid_probability_bytes_mean'] / ex['polynomial_bytes_mean']:.1f})")
     for rid, r in summary["robots"].items():
         c = r.get("common_part")
         if c:

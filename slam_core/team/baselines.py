@@ -164,9 +164,15 @@ def _as_rows(value: np.ndarray, name: str, width: int) -> np.ndarray:
 
 
 def occupancy_grid(poses: np.ndarray, ranges: np.ndarray, sensor_poses: np.ndarray,
-                   cell_m: float = 0.05, max_range_m: float = 4.0
-                   ) -> tuple[np.ndarray, np.ndarray]:
-    """Ternary occupancy grid of what a robot's range sensors saw (module docstring).
+                   cell_m: float = 0.05, max_range_m: float = 4.0,
+                   kind: str = "ternary") -> tuple[np.ndarray, np.ndarray]:
+    """Occupancy grid of what a robot's range sensors saw (module docstring).
+
+    ``kind="ternary"``: cells unknown / free / occupied (the cheapest grid to send).
+    ``kind="probability"``: what a mapping robot actually keeps and a ROS
+    ``nav_msgs/OccupancyGrid`` carries: log-odds accumulated per cell from every ray sample
+    (+0.85 per hit, -0.4 per pass; inverse sensor model of a sonar, a common textbook
+    choice) and sent as int8 occupancy 0..100, -1 unknown.
 
     Parameters
     ----------
@@ -204,6 +210,8 @@ def occupancy_grid(poses: np.ndarray, ranges: np.ndarray, sensor_poses: np.ndarr
             raise ValueError(f"{name} must be positive and finite, got {value!r}")
     if z.size == 0:
         raise ValueError("no rays: poses and sensor_poses must both be non-empty")
+    if kind not in ("ternary", "probability"):
+        raise ValueError(f"kind must be 'ternary' or 'probability', got {kind!r}")
 
     # sensor origin o = t + R(θ) s and ray heading φ = θ + β, shapes (K, S, 2) and (K, S)
     c, s = np.cos(pose[:, 2])[:, None], np.sin(pose[:, 2])[:, None]
@@ -227,6 +235,7 @@ def occupancy_grid(poses: np.ndarray, ranges: np.ndarray, sensor_poses: np.ndarr
     j0, j1 = int(cols.min()), int(cols.max())
     i0, i1 = int(rows.min()), int(rows.max())
     grid = np.full((i1 - i0 + 1, j1 - j0 + 1), UNKNOWN, dtype=np.int8)
+    passes = np.zeros(grid.shape, np.int64)
 
     # free: samples t_k = k · step for t_k < L (hit) or t_k ≤ L (no return, end included)
     step = cell_m / _MARCH_PER_CELL
@@ -247,9 +256,20 @@ def occupancy_grid(poses: np.ndarray, ranges: np.ndarray, sensor_poses: np.ndarr
         extra = np.flatnonzero(free_end[first:last]) + first
         ray = np.concatenate([ray, extra])
         t = np.concatenate([t, length[extra]])
-        grid[cell(oy[ray] + t * dy[ray]) - i0, cell(ox[ray] + t * dx[ray]) - j0] = FREE
+        rr, cc = cell(oy[ray] + t * dy[ray]) - i0, cell(ox[ray] + t * dx[ray]) - j0
+        grid[rr, cc] = FREE
+        # a pass counts against a cell only a cell short of the return (sonar model)
+        counted = ~hit[ray] | (t < length[ray] - cell_m)
+        np.add.at(passes, (rr[counted], cc[counted]), 1)
         first = last
 
     # occupied: the end point of every ray with a return (after the free marks: it wins)
-    grid[cell(end_y[hit]) - i0, cell(end_x[hit]) - j0] = OCCUPIED
+    hr, hc = cell(end_y[hit]) - i0, cell(end_x[hit]) - j0
+    grid[hr, hc] = OCCUPIED
+    if kind == "probability":
+        hits = np.zeros(grid.shape, np.int64)
+        np.add.at(hits, (hr, hc), 1)
+        log_odds = 0.85 * hits - 0.4 * passes
+        prob = np.rint(100.0 / (1.0 + np.exp(-np.clip(log_odds, -50, 50)))).astype(np.int8)
+        grid = np.where(grid == UNKNOWN, UNKNOWN, prob).astype(np.int8)
     return grid, np.array([j0 * cell_m, i0 * cell_m])
