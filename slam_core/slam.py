@@ -77,6 +77,7 @@ class PolySlam:
         self.p0_norm = position_norm(np.diag(np.square(cfg.threshold_p0_std)))
         self.step_count = 0
         self.map_full_events = 0
+        self._pending_merges: list[int] = []
         self._sensor_xy = np.array([p[:2] for p in cfg.sensor_poses])
         self._sensor_beta = np.array([p[2] for p in cfg.sensor_poses])
         self._quant_var = cfg.metres_per_count**2 / 6.0
@@ -156,13 +157,21 @@ class PolySlam:
             origins, phis = self._rays(sensors[idx])
             pts = origins + z[idx, None] * np.stack([np.cos(phis), np.sin(phis)], 1)
             weight = 1.0 / max(position_norm(ekf.P), 1e-12)
+            # landmarks are named by id here: a merge below may move slots around
+            best_ids = lm.ids[best] if n else np.zeros(len(best), np.int64)
             for p, r in zip(pts, idx, strict=True):
                 if eps[r] <= sigma:
                     rep.bad += 1
-                    self._add_bad(int(best[r]), p, weight, rep)
+                    self._add_bad(int(best_ids[r]), p, weight, rep)
                 else:
                     rep.unmapped += 1
                     self._add_unmapped(p, weight, rep)
+            # merges that refits made possible, once every point of the step is placed
+            for lid in self._pending_merges:
+                slot = self._slot_of(lid)
+                if slot is not None:
+                    self._merge_existing(slot, rep)
+            self._pending_merges.clear()
         self.clusters.expire(self.step_count, cfg.cluster_max_age_steps)
         self._finish(rep, t2)
         return rep
@@ -221,8 +230,17 @@ class PolySlam:
         return value, H_pose, -1.0 / g
 
     # ------------------------------------------------------------------ extraction
-    def _add_bad(self, slot: int, point: np.ndarray, weight: float, rep: StepReport) -> None:
+    def _slot_of(self, landmark_id: int) -> int | None:
+        hits = np.flatnonzero(self.landmarks.ids[: self.landmarks.count] == landmark_id)
+        return int(hits[0]) if len(hits) else None
+
+    def _add_bad(self, landmark_id: int, point: np.ndarray, weight: float,
+                 rep: StepReport) -> None:
         lm = self.landmarks
+        slot = self._slot_of(landmark_id)
+        if slot is None:  # merged away earlier in this step: the point is unmapped
+            self._add_unmapped(point, weight, rep)
+            return
         k = lm.qbad_count[slot]
         lm.qbad[slot, k] = (point[0], point[1], weight)
         lm.qbad_count[slot] = k + 1
@@ -261,7 +279,7 @@ class PolySlam:
             return
         self._set_shape(slot, fit)
         rep.refitted += 1
-        self._merge_existing(slot, rep)
+        self._pending_merges.append(int(lm.ids[slot]))
 
     def _set_shape(self, slot: int, fit: PolyFit) -> None:
         """New shape for an existing slot.  Choice: its covariance row is kept and the

@@ -1,0 +1,901 @@
+"""Replay a recorded CARMEN laser log through the polynomial SLAM, scored against the log's
+corrected poses (issue 7).
+
+What the filter gets, per scan k (it never sees a true pose):
+
+* **Ranges**: a few beams of the scan (default the five Khepera III ultrasound directions
+  −90, −45, 0, 45, 90°), as sensors at the laser origin; a beam beyond ``max_range_m`` or at
+  the laser's maximum is "no return"; optional extra Gaussian range noise.
+* **Odometry** (:class:`OdometryModel`): the true laser-pose increment between scans k−1 and
+  k, split into rotate – translate – rotate motion primitives (the odometry motion model of
+  Thrun et al., *Probabilistic Robotics* §5.4), each turned into the wheel travels of a
+  differential drive of wheelbase ``b`` and corrupted by the filter's own wheel-slip model.
+  The filter takes one ``PolySlam.step`` per primitive: the two first without ranges, the
+  last with the scan.
+
+Scores (per robot, in the frame of its first pose): ATE RMSE against the corrected poses,
+time-averaged pose NEES µ, map error ν (points every 0.01 m along each polynomial, distance
+to the nearest point of the *dataset cloud* — every return of every scan at its corrected
+pose —, mean per polynomial, then over polynomials), per-scan compute time, landmarks and
+map-full events.
+
+``robots = K > 1`` cuts the log into K consecutive pieces replayed at the same time as K
+robots, each in its own unknown frame.  Two robots detect each other when their true
+positions are within the detector's range and the segment between them passes no cloud
+point closer than ``los_clearance_m``; a new contact opens a rendezvous (Hello, MapDelta,
+Ack through the wire codec), exactly the team exchange of ``slam_core.team``; as in
+``polyslam simulate``, one exchange per contact (the pair must lose sight of each other
+before the next).
+
+Entry points: :func:`replay` (API), :func:`add_carmen_arguments` and :func:`run_carmen`
+(wired into ``polyslam replay --carmen FILE``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import math
+import sys
+import time
+import tomllib
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+from tqdm import tqdm
+
+from mock_hw.carmen import CarmenLog, LaserScan, read_carmen
+from mock_hw.detector import DetectorModel
+from slam_core import metrics
+from slam_core.config import SlamConfig, config_from_mapping
+from slam_core.errors import ConfigError, InputFileError
+from slam_core.geometry import compose, inverse, transform_points, wrap_angle
+from slam_core.slam import PolySlam
+from slam_core.team import wire
+from slam_core.team.exchange import PeerLedger, integrate_map_delta, map_delta_entries, mark_sent
+from slam_core.team.transform import detection_between, frame_transform
+
+#: The Khepera III ultrasound directions (deg), the default beams.
+KHEPERA_BEAMS_DEG = (-90.0, -45.0, 0.0, 45.0, 90.0)
+#: Laser range noise (m) the filter assumes before any extra noise (SICK LMS, ~1 cm, plus
+#: the residual error of the corrected poses).
+LASER_NOISE_STD_M = 0.02
+
+
+# ---------------------------------------------------------------------------- odometry
+@dataclass(frozen=True)
+class OdometryModel:
+    """Odometry made from a true pose increment: rotate – translate – rotate, each primitive
+    driven by a differential drive whose two wheel travels carry independent relative noise.
+
+    A primitive of wheel travels ``(Δl, Δr)`` is measured as ``(Δl (1 + ε_l), Δr (1 + ε_r))``
+    with ``ε ~ N(0, wheel_slip_std²)`` — exactly the filter's wheel model
+    (``SlamConfig.wheel_slip_std``), so the filter is configured with the same two numbers.
+    In pose terms (``s`` = slip, ``b`` = wheelbase), per primitive:
+
+    * rotation in place by δθ:   σ_θ = s |δθ| / √2 (and a drift of s (b/2) |δθ| / √2);
+    * straight translation δ:    σ_along = s δ / √2 and σ_θ = √2 s δ / b  (heading drift).
+
+    Noise is proportional to translation and rotation and zero when the robot stands still.
+    Defaults: s = 0.5 % (the figure the project's simulator uses for the Khepera's wheels),
+    b = 0.5 m (the size of the wheeled platforms the Radish logs were recorded with; a
+    Khepera's 8.8 cm would turn every metre of travel into 4.6° of heading noise): per
+    metre driven 0.35 cm along the path and 0.81° of heading; per 90° turned 0.32°.
+    """
+
+    wheel_slip_std: float = 0.005
+    """Relative std of each wheel's travel per motion primitive."""
+    wheelbase_m: float = 0.5
+    """Distance between the (virtual) wheels, metres."""
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.wheel_slip_std) and self.wheel_slip_std >= 0):
+            raise ValueError(f"wheel_slip_std must be >= 0, got {self.wheel_slip_std}")
+        if not (math.isfinite(self.wheelbase_m) and self.wheelbase_m > 0):
+            raise ValueError(f"wheelbase_m must be > 0, got {self.wheelbase_m}")
+
+    def primitives(self, increment: np.ndarray) -> np.ndarray:
+        """Noise-free wheel travels (3, 2) ``[Δl, Δr]`` (m) of rotate, translate, rotate.
+
+        ``increment`` (3,) is the pose change ``[dx, dy, dθ]`` in the start pose's body
+        frame.  A backward move is driven backwards (the first turn stays within ±90°).
+        """
+        dx, dy, dth = (float(v) for v in increment)
+        trans = math.hypot(dx, dy)
+        rot1 = math.atan2(dy, dx) if trans > 1e-9 else 0.0
+        if abs(rot1) > 0.5 * math.pi:
+            rot1, trans = float(wrap_angle(rot1 - math.pi)), -trans
+        rot2 = float(wrap_angle(dth - rot1))
+        half_b = 0.5 * self.wheelbase_m
+        return np.array([[-half_b * rot1, half_b * rot1], [trans, trans],
+                         [-half_b * rot2, half_b * rot2]])
+
+    def measure(self, increment: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """Measured wheel travels (3, 2): :meth:`primitives` times ``1 + ε``."""
+        wheels = self.primitives(increment)
+        return wheels * (1.0 + self.wheel_slip_std * rng.standard_normal(wheels.shape))
+
+
+# ---------------------------------------------------------------------------- settings
+@dataclass(frozen=True)
+class ReplaySettings:
+    """Everything a replay needs besides the log; defaults run."""
+
+    beams_deg: tuple[float, ...] = KHEPERA_BEAMS_DEG
+    """Wanted beam directions in the laser frame (deg); the nearest laser beam is used."""
+    max_range_m: float = 8.0
+    """Beyond this range a beam is "no return" (the filter's max range as well)."""
+    range_noise_std_m: float = 0.0
+    """Extra Gaussian noise added to every returned range (m); the filter's range noise
+    becomes ``hypot(LASER_NOISE_STD_M, range_noise_std_m)``."""
+    odometry: OdometryModel = field(default_factory=OdometryModel)
+    seed: int = 0
+    steps: int | None = None
+    """Use only the first N scans of the log (None: all)."""
+    robots: int = 1
+    """K: the log is cut into K consecutive pieces replayed at once as K robots."""
+    detector: DetectorModel = field(default_factory=lambda: DetectorModel(range_m=3.0))
+    """Robot-robot detection for ``robots > 1``: range (m) and noise."""
+    los_clearance_m: float = 0.05
+    """Line of sight: no cloud point within this distance of the segment between robots."""
+    max_landmarks: int = 512
+    """L_max: buildings need far more slots than the Khepera arena's 128."""
+
+    def __post_init__(self) -> None:
+        if not self.beams_deg:
+            raise ValueError("at least one beam is needed")
+        if not (math.isfinite(self.max_range_m) and self.max_range_m > 0):
+            raise ValueError(f"max_range_m must be > 0, got {self.max_range_m}")
+        if not (math.isfinite(self.range_noise_std_m) and self.range_noise_std_m >= 0):
+            raise ValueError(f"range_noise_std_m must be >= 0, got {self.range_noise_std_m}")
+        if self.steps is not None and self.steps < 2:
+            raise ValueError(f"steps must be >= 2, got {self.steps}")
+        if self.robots < 1:
+            raise ValueError(f"robots must be >= 1, got {self.robots}")
+
+
+def beam_directions(beams: int | None = None, angles_deg: tuple[float, ...] | None = None,
+                    fov_deg: float = 180.0) -> tuple[float, ...]:
+    """Beam directions (deg): ``beams`` evenly spaced over ``fov_deg`` centred on the
+    heading (ends included), or the explicit ``angles_deg``, or the Khepera five."""
+    if beams is not None and angles_deg is not None:
+        raise ValueError("give either a beam count or explicit angles, not both")
+    if not (0.0 < fov_deg <= 360.0):
+        raise ValueError(f"fov_deg must be in (0, 360], got {fov_deg}")
+    if angles_deg is not None:
+        bad = [a for a in angles_deg if abs(a) > 0.5 * fov_deg + 1e-9]
+        if bad:
+            raise ValueError(f"angles {bad} lie outside the {fov_deg:g}° field of view")
+        return tuple(float(a) for a in angles_deg)
+    if beams is None:
+        return tuple(a for a in KHEPERA_BEAMS_DEG if abs(a) <= 0.5 * fov_deg + 1e-9)
+    if beams < 1:
+        raise ValueError(f"beams must be >= 1, got {beams}")
+    if beams == 1:
+        return (0.0,)
+    return tuple(float(a) for a in np.linspace(-0.5 * fov_deg, 0.5 * fov_deg, beams))
+
+
+def select_beams(scan: LaserScan, beams_deg: tuple[float, ...]) -> np.ndarray:
+    """Index of the laser beam nearest each wanted direction; ValueError when a direction
+    is more than one beam step outside the laser's field of view (a 180-beam FLASER ends
+    at +89°, and +90° then takes that beam)."""
+    angles = scan.angles_rad
+    wanted = np.radians(beams_deg)
+    idx = np.abs(angles[None, :] - wanted[:, None]).argmin(axis=1)
+    miss = np.abs(angles[idx] - wanted) > abs(scan.angular_resolution_rad) + 1e-9
+    if miss.any():
+        lo, hi = np.degrees([angles.min(), angles.max()])
+        raise ValueError(f"beams {np.asarray(beams_deg)[miss].tolist()} deg are outside the "
+                         f"laser's field of view [{lo:.1f}, {hi:.1f}] deg")
+    return idx
+
+
+def replay_config(settings: ReplaySettings, sensor_angles_rad: np.ndarray,
+                  overrides: dict | None = None, source: str = "<config>") -> SlamConfig:
+    """The filter configuration of a replay: sensors at the laser origin, the odometry and
+    range models of ``settings``; then ``overrides`` (a ``[slam]`` TOML table) on top."""
+    odo = settings.odometry
+    base = SlamConfig(
+        max_landmarks=settings.max_landmarks,
+        sensor_poses=tuple((0.0, 0.0, float(a)) for a in sensor_angles_rad),
+        min_range_m=0.05,
+        max_range_m=settings.max_range_m,
+        range_noise_std_m=math.hypot(LASER_NOISE_STD_M, settings.range_noise_std_m),
+        wheelbase_m=odo.wheelbase_m,
+        wheel_slip_std=odo.wheel_slip_std,
+    )
+    return config_from_mapping(overrides, source=source, base=base) if overrides else base
+
+
+# ---------------------------------------------------------------------------- reference
+class CloudReference:
+    """The dataset's map reference: every return of every scan at its corrected pose.
+
+    Offers the two queries the scoring and the detector need (named as in
+    :class:`mock_hw.world.World`).
+    """
+
+    def __init__(self, points: np.ndarray) -> None:
+        self.points = np.asarray(points, float).reshape(-1, 2)
+        if not len(self.points):
+            raise ValueError("the log has no laser returns to score against")
+        self.tree = cKDTree(self.points)
+
+    @classmethod
+    def from_log(cls, log: CarmenLog) -> CloudReference:
+        return cls(log.point_cloud())
+
+    def distance_to_boundary(self, points: np.ndarray) -> np.ndarray:
+        """Distance (m) from each point (N, 2) to the nearest cloud point, shape (N,)."""
+        d, _ = self.tree.query(np.asarray(points, float).reshape(-1, 2))
+        return d
+
+    def line_of_sight(self, a: np.ndarray, b: np.ndarray, clearance_m: float = 0.05) -> bool:
+        """True when no cloud point lies within ``clearance_m`` of the segment a–b."""
+        a, b = np.asarray(a, float)[:2], np.asarray(b, float)[:2]
+        n = max(2, int(math.ceil(np.hypot(*(b - a)) / clearance_m)) + 1)
+        probes = a + np.linspace(0.0, 1.0, n)[:, None] * (b - a)
+        # probes every clearance_m: a point within clearance_m of the segment lies within
+        # clearance_m * sqrt(1.25) of a probe; this test is slightly conservative
+        d, _ = self.tree.query(probes, distance_upper_bound=clearance_m)
+        return bool(np.all(np.isinf(d)))
+
+
+# ---------------------------------------------------------------------------- one robot
+@dataclass(eq=False)
+class ReplayRun:
+    """One robot's replay: time series per scan and final map, in the frame of its first
+    pose (the robot's own start frame R_j,0), and the scores."""
+
+    robot_id: str
+    seed: int
+    true_start_pose: np.ndarray
+    """(3,) corrected laser pose of the first scan, log frame."""
+    true_poses: np.ndarray
+    """(N, 3) corrected poses in the start frame."""
+    est_poses: np.ndarray
+    """(N, 3) the filter's estimates after each scan."""
+    pose_covs: np.ndarray
+    """(N, 3, 3) their covariances."""
+    step_s: np.ndarray
+    """(N,) compute time of each scan (its filter steps), seconds."""
+    landmarks: np.ndarray
+    """(N,) landmark count after each scan."""
+    map: list[dict]
+    """Final map, docs/map-export.md entries (start frame)."""
+    diverged_steps: int = 0
+    map_full_events: int = 0
+    updates: int = 0
+    nees: np.ndarray = field(init=False)
+    ate_rmse_m: float = field(init=False)
+    map_error_m: float = field(init=False)
+    """nu against the dataset cloud (nan when the map is empty)."""
+    map_errors_m: np.ndarray = field(init=False)
+
+    def score(self, reference: CloudReference) -> None:
+        """NEES per scan, ATE RMSE and nu (map taken to the log frame by the true start)."""
+        self.nees = np.array([metrics.pose_nees(t, e, c) for t, e, c in
+                              zip(self.true_poses, self.est_poses, self.pose_covs, strict=True)])
+        self.ate_rmse_m = metrics.ate_rmse(self.true_poses, self.est_poses)
+        self.map_error_m, self.map_errors_m = metrics.map_error(
+            self.map, reference.distance_to_boundary,
+            lambda pts: transform_points(self.true_start_pose, pts))
+
+    def summary(self) -> dict:
+        """The keys of ``polyslam simulate --json`` for one run, plus the replay's counts."""
+        return {
+            "nees_mean": float(np.mean(self.nees)),
+            "map_error_m": self.map_error_m,
+            "ate_rmse_m": self.ate_rmse_m,
+            "step_ms_median": float(np.median(self.step_s) * 1e3),
+            "step_ms_p99": float(np.percentile(self.step_s, 99) * 1e3),
+            "landmarks": int(self.landmarks[-1]),
+            "map_full_events": self.map_full_events,
+            "diverged_steps": self.diverged_steps,
+            "updates": self.updates,
+            "scans": len(self.step_s),
+            "true_start_pose": [float(v) for v in self.true_start_pose],
+        }
+
+
+class ReplayAgent:
+    """One robot replaying a consecutive piece of the log with its own filter and frame."""
+
+    def __init__(self, robot_id: str, scans: list[LaserScan], beam_index: np.ndarray,
+                 config: SlamConfig, settings: ReplaySettings, index: int) -> None:
+        if len(scans) < 2:
+            raise ValueError(f"{robot_id}: a replay needs at least 2 scans")
+        self.robot_id = robot_id
+        self.scans = scans
+        self.beam_index = beam_index
+        self.settings = settings
+        self.slam = PolySlam(config)
+        self._odometry_rng = np.random.default_rng([settings.seed, index, 0])
+        self._range_rng = np.random.default_rng([settings.seed, index, 1])
+        self.start_pose = scans[0].pose.copy()
+        self._start_inv = inverse(self.start_pose)
+        n = len(scans)
+        self.true_poses = np.array([compose(self._start_inv, s.pose) for s in scans])
+        self.est_poses = np.zeros((n, 3))
+        self.pose_covs = np.zeros((n, 3, 3))
+        self.step_s = np.zeros(n)
+        self.landmarks = np.zeros(n, np.int64)
+        self.ranges = np.full((n, len(beam_index)), np.nan)
+        self.k = 0
+        self.diverged = 0
+        self.updates = 0
+
+    @property
+    def done(self) -> bool:
+        return self.k >= len(self.scans)
+
+    @property
+    def true_world_pose(self) -> np.ndarray:
+        """Corrected pose (world frame) of the latest scan processed."""
+        return self.scans[max(self.k - 1, 0)].pose
+
+    def scan_ranges(self, scan: LaserScan) -> np.ndarray:
+        """The selected beams of ``scan`` as the filter sees them (m, nan = no return)."""
+        z = scan.ranges_m[self.beam_index].copy()
+        if self.settings.range_noise_std_m > 0:
+            z += self.settings.range_noise_std_m * self._range_rng.standard_normal(len(z))
+        z[~(z <= self.settings.max_range_m)] = np.nan
+        return z
+
+    def step(self) -> None:
+        """Process the next scan: odometry from the previous one, then its ranges."""
+        k, slam = self.k, self.slam
+        z = self.scan_ranges(self.scans[k])
+        no_ranges = np.full(len(z), np.nan)
+        if k == 0:
+            wheels = np.zeros((1, 2))
+        else:
+            increment = compose(inverse(self.scans[k - 1].pose), self.scans[k].pose)
+            wheels = self.settings.odometry.measure(increment, self._odometry_rng)
+        t0 = time.perf_counter()
+        for i, (dl, dr) in enumerate(wheels):
+            rep = slam.step(float(dl), float(dr), z if i == len(wheels) - 1 else no_ranges)
+            self.diverged += rep.diverged
+            self.updates += rep.updates
+        self.step_s[k] = time.perf_counter() - t0
+        self.ranges[k] = z
+        self.k += 1
+        self.record()
+
+    def record(self) -> None:
+        """Store the filter's estimate as the one of the latest scan (also after a merge)."""
+        k = self.k - 1
+        self.est_poses[k] = self.slam.ekf.pose
+        self.pose_covs[k] = self.slam.ekf.pose_cov
+        self.landmarks[k] = self.slam.landmarks.count
+
+    def finish(self, reference: CloudReference) -> ReplayRun:
+        k = self.k
+        run = ReplayRun(robot_id=self.robot_id, seed=self.settings.seed,
+                       true_start_pose=self.start_pose.copy(), true_poses=self.true_poses[:k],
+                       est_poses=self.est_poses[:k], pose_covs=self.pose_covs[:k],
+                       step_s=self.step_s[:k], landmarks=self.landmarks[:k],
+                       map=self.slam.export_map(), diverged_steps=self.diverged,
+                       map_full_events=self.slam.map_full_events, updates=self.updates)
+        run.score(reference)
+        return run
+
+
+# ---------------------------------------------------------------------------- team
+@dataclass
+class Rendezvous:
+    """One rendezvous of two robots (scan index k of both pieces)."""
+
+    k: int
+    robots: tuple[str, str]
+    range_m: float
+    bytes: int
+    """Bytes of all five messages (two Hello, two MapDelta, one Ack per direction)."""
+    entries: dict[str, int]
+    """Receiver -> polynomial entries it received."""
+    outcome: dict[str, dict[str, int]]
+    """Receiver -> counts of fitted / merged / created / map_full."""
+
+
+class TeamReplay:
+    """K replay agents stepping together; mutual detection opens the rendezvous exchange."""
+
+    def __init__(self, agents: list[ReplayAgent], reference: CloudReference,
+                 settings: ReplaySettings, exchange: bool = True) -> None:
+        self.agents = {a.robot_id: a for a in agents}
+        self.exchange_enabled = exchange
+        self.reference = reference
+        self.settings = settings
+        self.detector = settings.detector
+        self.ledgers: dict[tuple[str, str], PeerLedger] = {}
+        self.in_contact: set[tuple[str, str]] = set()
+        self.rendezvous: list[Rendezvous] = []
+        self._rng = np.random.default_rng([settings.seed, 10_000])
+        self._seq = dict.fromkeys(self.agents, 0)
+
+    def step(self) -> None:
+        """Every robot still replaying takes its next scan; then every pair of them checks
+        mutual detection and a new contact opens a rendezvous (one exchange per contact)."""
+        active = [a for a in self.agents.values() if not a.done]
+        for agent in active:
+            agent.step()
+        if not self.exchange_enabled:
+            return
+        for a_j, a_l in itertools.combinations(active, 2):
+            pair = (a_j.robot_id, a_l.robot_id)
+            if not self._sees(a_j.true_world_pose, a_l.true_world_pose):
+                self.in_contact.discard(pair)
+                continue
+            if pair not in self.in_contact:
+                self._exchange(a_j, a_l)
+            self.in_contact.add(pair)
+
+    def _sees(self, pose_j: np.ndarray, pose_l: np.ndarray) -> bool:
+        d = math.hypot(*(pose_l[:2] - pose_j[:2]))
+        return 0.0 < d <= self.detector.range_m and self.reference.line_of_sight(
+            pose_j, pose_l, self.settings.los_clearance_m)
+
+    def _next_seq(self, rid: str) -> int:
+        self._seq[rid] += 1
+        return self._seq[rid]
+
+    def _hello(self, agent: ReplayAgent, peer: str, range_m: float, bearing_rad: float
+               ) -> wire.Hello:
+        det = self.detector
+        cov = agent.slam.ekf.pose_cov
+        return wire.Hello(
+            sender_id=agent.robot_id, peer_id=peer, seq=self._next_seq(agent.robot_id),
+            step=agent.k, time_s=float(agent.scans[agent.k - 1].timestamp_s),
+            pose=tuple(float(v) for v in agent.slam.ekf.pose),
+            pose_cov=wire.cov_to_upper(0.5 * (cov + cov.T)),
+            range_m=max(range_m + det.range_std_m * float(self._rng.standard_normal()), 1e-3),
+            bearing_rad=float(wrap_angle(bearing_rad + det.bearing_std_rad
+                                         * float(self._rng.standard_normal()))),
+            range_std_m=det.range_std_m, bearing_std_rad=det.bearing_std_rad, wants_map=True)
+
+    def _exchange(self, a_j: ReplayAgent, a_l: ReplayAgent) -> None:
+        """Hello both ways, then each robot's map delta to the other, folded in, acked."""
+        j, l = a_j.robot_id, a_l.robot_id
+        d, alpha_jl, alpha_lj = detection_between(a_j.true_world_pose, a_l.true_world_pose)
+        sent = 0
+        hellos = {}
+        for agent, peer, bearing in ((a_j, l, alpha_jl), (a_l, j, alpha_lj)):
+            data = wire.encode(self._hello(agent, peer, d, bearing))
+            sent += len(data)
+            hellos[agent.robot_id] = wire.decode(data)
+        # both deltas are taken before either map changes
+        outgoing = []
+        for src, dst in ((a_l, a_j), (a_j, a_l)):
+            ledger = self.ledgers.setdefault((src.robot_id, dst.robot_id), PeerLedger())
+            entries, removed = map_delta_entries(src.slam, ledger)
+            delta = wire.MapDelta(sender_id=src.robot_id, seq=self._next_seq(src.robot_id),
+                                  rendezvous_id=hellos[dst.robot_id].seq, entries=entries,
+                                  removed=removed[:wire.MAX_REMOVED])
+            outgoing.append((src, dst, ledger, delta))
+        entries_in, outcome = {}, {}
+        for src, dst, ledger, delta in outgoing:
+            data = wire.encode(delta)
+            sent += len(data)
+            received = wire.decode(data)
+            h_src, h_dst = hellos[src.robot_id], hellos[dst.robot_id]
+            transform = frame_transform(
+                dst.slam.ekf.pose.copy(), np.array(h_src.pose), h_dst.range_m,
+                h_dst.bearing_rad, h_src.bearing_rad, dst.slam.ekf.pose_cov.copy(),
+                h_src.pose_cov_matrix(), self.detector.covariance())
+            report = integrate_map_delta(dst.slam, received, transform,
+                                         h_src.pose_cov_matrix(), self.detector.covariance())
+            ack = wire.Ack(sender_id=dst.robot_id, acked_seq=received.seq,
+                           applied=min(report.received, wire.MAX_APPLIED))
+            sent += len(wire.encode(ack))
+            mark_sent(ledger, delta.entries, delta.removed)
+            entries_in[dst.robot_id] = len(delta.entries)
+            outcome[dst.robot_id] = {"fitted": report.fitted, "merged": report.merged,
+                                     "created": report.created, "map_full": report.map_full}
+        for agent in (a_j, a_l):
+            agent.record()
+        self.rendezvous.append(Rendezvous(k=a_j.k - 1, robots=(j, l), range_m=d, bytes=sent,
+                                          entries=entries_in, outcome=outcome))
+
+
+# ---------------------------------------------------------------------------- replay
+@dataclass
+class ReplayResult:
+    """A replay's runs (per robot), the team's rendezvous and the merged figures."""
+
+    dataset: str
+    settings: ReplaySettings
+    config: SlamConfig
+    beam_deg: tuple[float, ...]
+    """Directions of the laser beams actually used (deg)."""
+    runs: dict[str, ReplayRun]
+    rendezvous: list[Rendezvous] = field(default_factory=list)
+    merged: dict | None = None
+    """robots > 1: ν of all maps together and ATE over all robots' scans."""
+    wall_s: float = 0.0
+
+
+def split_log(scans: list[LaserScan], robots: int) -> list[list[LaserScan]]:
+    """K consecutive pieces of equal length (the remainder goes to the last)."""
+    n = len(scans) // robots
+    if n < 2:
+        raise ValueError(f"{len(scans)} scans cannot be cut into {robots} pieces of >= 2")
+    return [scans[i * n:(i + 1) * n if i < robots - 1 else len(scans)] for i in range(robots)]
+
+
+def replay(log: CarmenLog, settings: ReplaySettings | None = None,
+           overrides: dict | None = None, reference: CloudReference | None = None,
+           progress: bool = False, override_source: str = "<config>",
+           exchange: bool = True) -> ReplayResult:
+    """Replay ``log`` as ``settings.robots`` robots and score every run.
+
+    ``overrides`` is a ``[slam]`` table applied on top of :func:`replay_config`;
+    ``reference`` can be passed in to reuse one cloud over several replays;
+    ``exchange=False`` replays the K robots without rendezvous (each alone).
+    """
+    settings = settings or ReplaySettings()
+    scans = log.scans[: settings.steps] if settings.steps else log.scans
+    if len(scans) < 2:
+        raise InputFileError(f"{log.path}: fewer than 2 laser scans")
+    beam_index = select_beams(scans[0], settings.beams_deg)
+    sensor_angles = scans[0].angles_rad[beam_index]
+    config = replay_config(settings, sensor_angles, overrides, override_source)
+    reference = reference or CloudReference.from_log(log)
+    pieces = split_log(scans, settings.robots)
+    ids = ["r1"] if settings.robots == 1 else [f"r{i + 1}" for i in range(settings.robots)]
+    agents = [ReplayAgent(rid, piece, beam_index, config, settings, i)
+              for i, (rid, piece) in enumerate(zip(ids, pieces, strict=True))]
+    team = TeamReplay(agents, reference, settings, exchange=exchange)
+    t0 = time.perf_counter()
+    total = max(len(p) for p in pieces)
+    with tqdm(total=total, desc=f"replay {log.path.name}", unit="scan", file=sys.stderr,
+              disable=not progress, leave=False) as bar:
+        for _ in range(total):
+            team.step()
+            bar.update()
+    runs = {a.robot_id: a.finish(reference) for a in agents}
+    result = ReplayResult(dataset=log.path.name, settings=settings, config=config,
+                          beam_deg=tuple(round(float(v), 4) for v in np.degrees(sensor_angles)),
+                          runs=runs, rendezvous=team.rendezvous,
+                          wall_s=time.perf_counter() - t0)
+    if settings.robots > 1:
+        result.merged = merged_scores(runs, reference)
+    return result
+
+
+def merged_scores(runs: dict[str, ReplayRun], reference: CloudReference) -> dict:
+    """The team as one: ν of every robot's map (each through its own true start pose)
+    against the cloud, and ATE RMSE over all robots' scans."""
+    per_poly = []
+    for run in runs.values():
+        _, errs = metrics.map_error(run.map, reference.distance_to_boundary,
+                                    lambda p, r=run: transform_points(r.true_start_pose, p))
+        per_poly.append(errs)
+    errs = np.concatenate(per_poly)
+    sq = np.concatenate([np.sum((r.true_poses[:, :2] - r.est_poses[:, :2]) ** 2, axis=1)
+                         for r in runs.values()])
+    return {"map_error_m": float(errs.mean()) if len(errs) else float("nan"),
+            "ate_rmse_m": float(np.sqrt(sq.mean())),
+            "polynomials": int(len(errs))}
+
+
+# ---------------------------------------------------------------------------- summary
+def _mean(values: list[float]) -> float | None:
+    """Mean of the finite values, None when there are none (JSON has no NaN)."""
+    finite = [v for v in values if v is not None and math.isfinite(v)]
+    return float(np.mean(finite)) if finite else None
+
+
+def summarize(results: list[ReplayResult], alone: list[ReplayResult] | None = None) -> dict:
+    """JSON summary with the keys of ``polyslam simulate --json``, averaged over the runs
+    (``per_seed`` keeps each run).  ``alone``: the same seeds without the team exchange."""
+    first = results[0]
+    robots = {}
+    for rid in first.runs:
+        per = [r.runs[rid].summary() for r in results]
+        steps = np.concatenate([r.runs[rid].step_s for r in results])
+        row: dict = {key: _mean([p[key] for p in per])
+                     for key in ("nees_mean", "map_error_m", "ate_rmse_m", "landmarks",
+                                 "map_full_events", "diverged_steps", "updates")}
+        row["step_ms_median"] = float(np.median(steps) * 1e3)
+        row["step_ms_p99"] = float(np.percentile(steps, 99) * 1e3)
+        row["scans"] = per[0]["scans"]
+        row["true_start_pose"] = per[0]["true_start_pose"]
+        row["per_seed"] = [{k: (p[k] if p[k] is None or math.isfinite(p[k]) else None)
+                            for k in ("nees_mean", "map_error_m", "ate_rmse_m", "landmarks",
+                                      "map_full_events")} for p in per]
+        if first.settings.robots > 1:
+            row["rendezvous"] = _mean([sum(rid in rv.robots for rv in r.rendezvous)
+                                       for r in results])
+        if alone:
+            solo = [r.runs[rid].summary() for r in alone]
+            row["single_robot"] = {k: _mean([p[k] for p in solo])
+                                   for k in ("nees_mean", "map_error_m", "ate_rmse_m",
+                                             "landmarks")}
+        robots[rid] = row
+    settings = asdict(first.settings)
+    summary = {"runs": len(results), "seed": first.settings.seed, "dataset": first.dataset,
+               "beams_deg": list(first.beam_deg), "settings": settings, "robots": robots}
+    if first.merged is not None:
+        merged = {key: _mean([r.merged[key] for r in results]) for key in first.merged}
+        merged["rendezvous"] = _mean([len(r.rendezvous) for r in results])
+        merged["exchange_bytes"] = _mean([sum(rv.bytes for rv in r.rendezvous)
+                                          for r in results])
+        if alone:
+            merged["single_robot"] = {key: _mean([r.merged[key] for r in alone])
+                                      for key in ("map_error_m", "ate_rmse_m")}
+        summary["merged"] = merged
+    return summary
+
+
+def _fmt(value: float | None, width: int, digits: int) -> str:
+    return f"{'-':>{width}}" if value is None else f"{value:{width}.{digits}f}"
+
+
+def format_table(summary: dict) -> str:
+    """The results table printed by ``run_carmen``."""
+    n, s = summary["runs"], summary["settings"]
+    odo = s["odometry"]
+    lines = [f"{summary['dataset']}: {n} run(s) from seed {summary['seed']}, "
+             f"{len(summary['beams_deg'])} beams, max range {s['max_range_m']:g} m, "
+             f"wheel slip {odo['wheel_slip_std']:g}, wheelbase {odo['wheelbase_m']:g} m",
+             f"{'robot':6} {'scans':>5} {'ATE [m]':>8} {'nu [m]':>7} {'mu (NEES)':>10} "
+             f"{'step ms med/p99':>16} {'landmarks':>9} {'map full':>8}"]
+    for rid, r in summary["robots"].items():
+        lines.append(f"{rid:6} {r['scans']:5d} {_fmt(r['ate_rmse_m'], 8, 3)} "
+                     f"{_fmt(r['map_error_m'], 7, 3)} {_fmt(r['nees_mean'], 10, 1)} "
+                     f"{r['step_ms_median']:7.2f}/{r['step_ms_p99']:<8.2f} "
+                     f"{r['landmarks']:9.1f} {r['map_full_events']:8.1f}")
+    merged = summary.get("merged")
+    if merged:
+        lines.append(f"{'team':6} {'':5} {_fmt(merged['ate_rmse_m'], 8, 3)} "
+                     f"{_fmt(merged['map_error_m'], 7, 3)}   all maps together: "
+                     f"{merged['polynomials']:.0f} polynomials, {merged['rendezvous']:.1f} "
+                     f"rendezvous, {merged['exchange_bytes']:.0f} B exchanged")
+        if "single_robot" in merged:
+            lines.append(f"{'robot':6} {'ATE alone':>9} {'nu alone':>8} {'rendezvous':>10}")
+            for rid, r in summary["robots"].items():
+                solo = r["single_robot"]
+                lines.append(f"{rid:6} {_fmt(solo['ate_rmse_m'], 9, 3)} "
+                             f"{_fmt(solo['map_error_m'], 8, 3)} {r['rendezvous']:10.1f}")
+            solo = merged["single_robot"]
+            lines.append(f"{'team':6} {_fmt(solo['ate_rmse_m'], 9, 3)} "
+                         f"{_fmt(solo['map_error_m'], 8, 3)}")
+    lines.append("ATE and nu against the corrected poses and the cloud of all scans "
+                 "(frame of each robot's first pose); mu: time-averaged pose NEES, 3 dof "
+                 "(ideal 3); step: one scan (3 filter steps).")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------- plots
+def plot_replay(result: ReplayResult, reference: CloudReference, path: Path,
+                robot_id: str | None = None) -> None:
+    """PNG of the map(s) over the dataset cloud with the true and estimated paths, in the
+    style of :func:`firmware_bridge.plots.plot_run` (world frame of the log)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from firmware_bridge.plots import ELLIPSE_EVERY, _ellipse
+    from slam_core.polynomial import sample_arclength
+
+    runs = [result.runs[robot_id]] if robot_id else list(result.runs.values())
+    fig, ax = plt.subplots(figsize=(10, 8))
+    cloud = reference.points
+    ax.scatter(cloud[:, 0], cloud[:, 1], s=0.2, color="red", alpha=0.25, linewidths=0,
+               label="dataset cloud (corrected poses)", rasterized=True)
+    first = True
+    for run in runs:
+        start = run.true_start_pose
+        for entry in run.map:
+            c = np.asarray(entry["coefficients"])
+            axis = 0 if entry["axis"] == "x1" else 1
+            pts = transform_points(start, sample_arclength(axis, entry["xi_ref"], c[:-1], c[-1],
+                                                           tuple(entry["domain"]), 0.01))
+            ax.plot(pts[:, 0], pts[:, 1], color="green", lw=1.8, alpha=0.8,
+                    label="mapped polynomials" if first else None)
+            first = False
+    for i, run in enumerate(runs):
+        start = run.true_start_pose
+        true_xy = transform_points(start, run.true_poses[:, :2])
+        est_xy = transform_points(start, run.est_poses[:, :2])
+        ax.plot(true_xy[:, 0], true_xy[:, 1], color="blue", lw=1.0,
+                label="true path" if i == 0 else None)
+        ax.plot(est_xy[:, 0], est_xy[:, 1], "--", color="red", lw=1.0,
+                label="estimated path" if i == 0 else None)
+        c, s = np.cos(start[2]), np.sin(start[2])
+        rot = np.array([[c, -s], [s, c]])
+        for k in range(0, len(est_xy), ELLIPSE_EVERY):
+            e = _ellipse(est_xy[k], rot @ run.pose_covs[k, :2, :2] @ rot.T)
+            ax.plot(e[:, 0], e[:, 1], color="purple", lw=0.8,
+                    label="3-sigma position ellipse" if (i == 0 and k == 0) else None)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    if len(runs) == 1:
+        run = runs[0]
+        ax.set_title(f"{result.dataset} {run.robot_id}, seed {run.seed}, "
+                     f"{len(result.beam_deg)} beams: nu = {run.map_error_m:.3f} m, "
+                     f"ATE = {run.ate_rmse_m:.3f} m, mu = {np.mean(run.nees):.2f}, "
+                     f"{len(run.map)} polynomials")
+    elif result.merged:
+        ax.set_title(f"{result.dataset}, {len(runs)} robots, {len(result.beam_deg)} beams: "
+                     f"nu = {result.merged['map_error_m']:.3f} m, "
+                     f"ATE = {result.merged['ate_rmse_m']:.3f} m, "
+                     f"{len(result.rendezvous)} rendezvous")
+    ax.legend(loc="upper right", fontsize=8, markerscale=20)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------- CLI
+def _angles(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected degrees separated by commas, got {text!r}"
+                                         ) from None
+    if not values:
+        raise argparse.ArgumentTypeError("expected at least one angle")
+    return values
+
+
+def _odometry(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected SLIP or SLIP,WHEELBASE_M, got {text!r}"
+                                         ) from None
+    if len(values) not in (1, 2):
+        raise argparse.ArgumentTypeError(f"expected SLIP or SLIP,WHEELBASE_M, got {text!r}")
+    return values
+
+
+def add_carmen_arguments(parser: argparse.ArgumentParser | argparse._ArgumentGroup,
+                         mode: argparse._MutuallyExclusiveGroup | None = None) -> None:
+    """Add the ``--carmen`` options (all prefixed ``--carmen``) to a parser or argument group.
+
+    ``mode``: a mutually exclusive group of the command's input modes (e.g. ``--log``) that
+    receives ``--carmen FILE`` itself; the other options go to ``parser``.  ``run_carmen``
+    also honours a command-wide ``--json`` / ``--out`` when ``--carmen-json`` /
+    ``--carmen-out`` are not given.
+    """
+    odo = OdometryModel()
+    p = parser.add_argument
+    (mode or parser).add_argument(
+        "--carmen", metavar="FILE", type=Path,
+        help="replay a CARMEN laser log (FLASER/ROBOTLASER1 lines, .gz or plain) whose poses "
+             "are the ground truth, e.g. ../shared/datasets/carmen/aces-corrected.log.gz")
+    beams = parser.add_mutually_exclusive_group()
+    beams.add_argument("--carmen-beams", type=int, metavar="N",
+                       help="use N laser beams evenly spaced over --carmen-fov-deg, both ends "
+                            "included (37 over 180 deg = every 5 deg); default: the five "
+                            "Khepera III ultrasound directions -90,-45,0,45,90 deg")
+    beams.add_argument("--carmen-angles", type=_angles, metavar="A,B,...",
+                       help="use the laser beams nearest these directions (deg, 0 = ahead, "
+                            "positive to the left)")
+    p("--carmen-fov-deg", type=float, default=180.0, metavar="DEG",
+      help="field of view the --carmen-beams are spread over (default 180)")
+    p("--carmen-max-range", type=float, default=ReplaySettings.max_range_m, metavar="M",
+      help="beams longer than this are 'no return'; also the filter's max range "
+           f"(default {ReplaySettings.max_range_m:g} m)")
+    p("--carmen-range-noise", type=float, default=0.0, metavar="M",
+      help="extra Gaussian noise std added to every range (default 0 m)")
+    p("--carmen-odometry-noise", type=_odometry, metavar="SLIP[,WHEELBASE_M]",
+      default=(odo.wheel_slip_std, odo.wheelbase_m),
+      help="odometry model: relative std of each wheel's travel per rotate/translate/rotate "
+           "primitive, and the virtual wheelbase; the filter is configured with the same "
+           f"values (default {odo.wheel_slip_std:g},{odo.wheelbase_m:g}: per metre driven "
+           "0.35 cm along the path and 0.81 deg of heading; per 90 deg turned 0.32 deg)")
+    p("--carmen-seed", type=int, default=0, metavar="S", help="first seed of the odometry and "
+      "range noise (default 0)")
+    p("--carmen-runs", type=int, default=1, metavar="N",
+      help="Monte Carlo runs over seeds S..S+N-1; figures are averaged (default 1)")
+    p("--carmen-steps", type=int, metavar="N", help="use only the first N scans of the log")
+    p("--carmen-robots", type=int, default=1, metavar="K",
+      help="cut the log into K consecutive pieces replayed at once as K robots that exchange "
+           "maps when they detect each other (default 1)")
+    p("--carmen-detection-range", type=float, default=3.0, metavar="M",
+      help="robots detect each other within this range with a clear line of sight "
+           "(judged from the scan cloud; default 3 m)")
+    p("--carmen-config", type=Path, metavar="FILE",
+      help="TOML file whose [slam] table overrides the replay's filter configuration")
+    p("--carmen-out", type=Path, metavar="DIR",
+      help="write a PNG per robot (and the team's) and a map export per robot")
+    p("--carmen-json", type=Path, metavar="FILE", help="write the summary as JSON")
+
+
+def settings_from_args(args: argparse.Namespace) -> ReplaySettings:
+    odo = args.carmen_odometry_noise
+    odometry = OdometryModel(wheel_slip_std=odo[0],
+                             wheelbase_m=odo[1] if len(odo) > 1 else OdometryModel.wheelbase_m)
+    return ReplaySettings(
+        beams_deg=beam_directions(args.carmen_beams, args.carmen_angles, args.carmen_fov_deg),
+        max_range_m=args.carmen_max_range, range_noise_std_m=args.carmen_range_noise,
+        odometry=odometry, seed=args.carmen_seed, steps=args.carmen_steps,
+        robots=args.carmen_robots,
+        detector=replace(DetectorModel(), range_m=args.carmen_detection_range))
+
+
+def _read_overrides(path: Path | None) -> dict | None:
+    if path is None:
+        return None
+    try:
+        doc = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read: {err.strerror or err}") from err
+    except tomllib.TOMLDecodeError as err:
+        raise ConfigError(f"{path}: not valid TOML: {err}") from err
+    table = doc.get("slam", {})
+    if not isinstance(table, dict):
+        raise ConfigError(f"{path}: slam: expected a table")
+    return table
+
+
+def run_carmen(args: argparse.Namespace) -> int:
+    """Run ``--carmen``: replay, print the table, write --carmen-out / --carmen-json.
+
+    Returns the exit code: 0, or 2 for bad option values.  A bad log or config file raises
+    :class:`~slam_core.errors.InputFileError`, which the CLI turns into exit code 2.
+    """
+    if args.carmen is None:
+        print("polyslam: error: --carmen FILE is required", file=sys.stderr)
+        return 2
+    out_dir = args.carmen_out or getattr(args, "out", None)
+    json_path = args.carmen_json or getattr(args, "json", None)
+    overrides = _read_overrides(args.carmen_config)
+    log = read_carmen(args.carmen)
+    if len(log) < 2:
+        raise InputFileError(f"{log.path}: fewer than 2 laser scans (FLASER/ROBOTLASER1)")
+    try:
+        settings = settings_from_args(args)
+        if args.carmen_runs < 1:
+            raise ValueError(f"--carmen-runs must be >= 1, got {args.carmen_runs}")
+        select_beams(log.scans[0], settings.beams_deg)
+        split_log(log.scans[: settings.steps] if settings.steps else log.scans, settings.robots)
+    except ValueError as err:
+        print(f"polyslam: error: {err}", file=sys.stderr)
+        return 2
+    reference = CloudReference.from_log(log)
+    seeds = range(settings.seed, settings.seed + args.carmen_runs)
+    source = str(args.carmen_config)
+    results = [replay(log, replace(settings, seed=s), overrides, reference, progress=True,
+                      override_source=source) for s in seeds]
+    alone = None
+    if settings.robots > 1:
+        alone = [replay(log, replace(settings, seed=s), overrides, reference, progress=True,
+                        override_source=source, exchange=False) for s in seeds]
+    summary = summarize(results, alone)
+    print(format_table(summary))
+    if out_dir:
+        write_outputs(Path(out_dir), results[0], reference)
+        print(f"wrote plots and map exports to {out_dir}/")
+    if json_path:
+        json_path = Path(json_path)
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(json.dumps(summary, indent=2) + "\n")
+        print(f"wrote {json_path}")
+    return 0
+
+
+def write_outputs(out: Path, result: ReplayResult, reference: CloudReference) -> None:
+    """PNG and map export per robot of one replay; a team PNG when there are several."""
+    out.mkdir(parents=True, exist_ok=True)
+    stem = Path(result.dataset).name.split(".")[0]
+    for rid, run in result.runs.items():
+        plot_replay(result, reference, out / f"{stem}_{rid}.png", robot_id=rid)
+        (out / f"{stem}_{rid}_map.json").write_text(json.dumps(run.map, indent=1) + "\n")
+    if len(result.runs) > 1:
+        plot_replay(result, reference, out / f"{stem}_team.png")
+
+
+__all__ = ["CloudReference", "KHEPERA_BEAMS_DEG", "OdometryModel", "ReplayAgent",
+           "ReplayResult", "ReplayRun", "ReplaySettings", "TeamReplay", "add_carmen_arguments",
+           "beam_directions", "replay", "replay_config", "run_carmen", "select_beams",
+           "summarize"]
