@@ -71,8 +71,9 @@ def _drive(world: World, slam: PolySlam, steps: int, seed: int,
     return out
 
 
-def _filterpy_pair(slam: PolySlam, rows: tuple, reps: int) -> tuple[float, float]:
-    """Median seconds of (filterpy predict+update, our predict+update) for the same work."""
+def _filterpy_pair(slam: PolySlam, rows: tuple, reps: int) -> tuple[float, float, float]:
+    """Median seconds of (filterpy predict+update, our predict+update, our update alone)
+    for the same work."""
     from filterpy.kalman import ExtendedKalmanFilter
 
     y, Hp, Hc, slots = rows
@@ -102,15 +103,18 @@ def _filterpy_pair(slam: PolySlam, rows: tuple, reps: int) -> tuple[float, float
         t_fp.append(time.perf_counter() - t0)
     ekf = slam.ekf
     P0, x0 = ekf.P.copy(), ekf.x.copy()
-    t_ours = []
+    t_ours, t_update = [], []
     for _ in range(reps):
         ekf.P[:], ekf.x[:] = P0, x0
         t0 = time.perf_counter()
         ekf.predict(0.02, 0.025, slam.config.wheelbase_m, (1e-4, 1e-4), (1e-3, 1e-3, 1e-4))
+        t1 = time.perf_counter()
         ekf.update(y, Hp, Hc, slots, R)
-        t_ours.append(time.perf_counter() - t0)
+        t2 = time.perf_counter()
+        t_ours.append(t2 - t0)
+        t_update.append(t2 - t1)
     ekf.P[:], ekf.x[:] = P0, x0
-    return float(np.median(t_fp)), float(np.median(t_ours))
+    return float(np.median(t_fp)), float(np.median(t_ours)), float(np.median(t_update))
 
 
 def _capture_rows(slam: PolySlam, world: World) -> tuple:
@@ -147,13 +151,14 @@ def run_core_bench(steps: int = 2000, reps: int = 300, memory_steps: int = 10_00
         predict_s = np.array([rep.predict_s for _, rep in timed])
         extraction_s = np.array([rep.extraction_s for _, rep in timed])
         updates = np.array([rep.updates for _, rep in timed])
-        t_fp, t_ours = _filterpy_pair(slam, _capture_rows(slam, world), reps)
+        t_fp, t_ours, t_upd = _filterpy_pair(slam, _capture_rows(slam, world), reps)
         result["core"][str(n)] = {
             "landmarks": slam.landmarks.count,
             "step_ms_median": float(np.median(step_s) * 1e3),
             "step_ms_p99": float(np.percentile(step_s, 99) * 1e3),
             "predict_ms_median": float(np.median(predict_s) * 1e3),
-            "update_ms_median": float(np.median(update_s) * 1e3),
+            "association_update_ms_median": float(np.median(update_s) * 1e3),
+            "update_ms_median": t_upd * 1e3,
             "extraction_ms_median": float(np.median(extraction_s) * 1e3),
             "updates_per_step_mean": float(updates.mean()),
             "filter_math_ms_median": t_ours * 1e3,
@@ -182,18 +187,21 @@ def run_core_bench(steps: int = 2000, reps: int = 300, memory_steps: int = 10_00
 
 
 def format_core_bench(result: dict) -> str:
-    lines = [f"{'landmarks':>9} {'step med':>9} {'step p99':>9} {'predict':>8} {'update':>8} "
-             f"{'extract':>8} {'upd/step':>8} {'ours':>8} {'filterpy':>9} {'ratio':>6}",
-             f"{'':9} {'[ms]':>9} {'[ms]':>9} {'[ms]':>8} {'[ms]':>8} {'[ms]':>8} {'':>8} "
-             f"{'[ms]':>8} {'[ms]':>9}"]
+    lines = [f"{'landmarks':>9} {'step med':>9} {'step p99':>9} {'predict':>8} {'assoc+upd':>9} "
+             f"{'extract':>8} {'upd/step':>8} {'update':>8} {'pred+upd':>9} {'filterpy':>9} "
+             f"{'ratio':>6}",
+             f"{'':9} {'[ms]':>9} {'[ms]':>9} {'[ms]':>8} {'[ms]':>9} {'[ms]':>8} {'':>8} "
+             f"{'[ms]':>8} {'[ms]':>9} {'[ms]':>9}"]
     for n, r in result["core"].items():
         lines.append(f"{n:>9} {r['step_ms_median']:9.3f} {r['step_ms_p99']:9.3f} "
-                     f"{r['predict_ms_median']:8.3f} {r['update_ms_median']:8.3f} "
+                     f"{r['predict_ms_median']:8.3f} {r['association_update_ms_median']:9.3f} "
                      f"{r['extraction_ms_median']:8.3f} {r['updates_per_step_mean']:8.2f} "
-                     f"{r['filter_math_ms_median']:8.3f} {r['filterpy_ms_median']:9.3f} "
-                     f"{r['filterpy_ratio']:6.1f}")
-    lines.append("ours / filterpy: the same predict + update (same state, Jacobians, rows); "
-                 "filterpy dense as written in its docs.")
+                     f"{r['update_ms_median']:8.3f} {r['filter_math_ms_median']:9.3f} "
+                     f"{r['filterpy_ms_median']:9.3f} {r['filterpy_ratio']:6.1f}")
+    lines.append("step = predict + association (ray intersections, H rows) + EKF update + "
+                 "extraction.  'update', 'pred+upd': the EKF math alone; filterpy: its "
+                 "ExtendedKalmanFilter doing the same predict + update (same state, Jacobians, "
+                 "rows; dense as its docs write it); ratio = filterpy / pred+upd.")
     lines.append(f"step time 64 -> 128 landmarks: x{result['growth_64_to_128']:.2f}")
     lines.append(f"tracemalloc: {result['tracemalloc_growth_bytes']:+d} bytes over "
                  f"{result['memory_steps']} steps (after the first 1000)")
