@@ -181,11 +181,11 @@ class PolySlam:
 
     def _rays(self, sensors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World-frame origins (k, 2) and headings (k,) of the given sensors."""
-        x1, x2, th = self.ekf.pose
+        pose = self.ekf.pose
+        th = pose[2]
         c, s = math.cos(th), math.sin(th)
-        sxy = self._sensor_xy[sensors]
-        origins = np.stack([x1 + c * sxy[:, 0] - s * sxy[:, 1],
-                            x2 + s * sxy[:, 0] + c * sxy[:, 1]], 1)
+        # o = [x1, x2] + R(theta) s_i
+        origins = self._sensor_xy[sensors] @ np.array([[c, s], [-s, c]]) + pose[:2]
         return origins, th + self._sensor_beta[sensors]
 
     # ------------------------------------------------------------------ measurement model
