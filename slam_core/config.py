@@ -49,6 +49,12 @@ class SlamConfig:
     # --- extraction / association (choices)
     merge_min_overlap_m: float = 0.05
     """choice: shortest common region (on the variate axis) that counts as an overlap."""
+    merge_gap_m: float = 0.0
+    """choice: curves whose nearest endpoints are this close may merge as a continuation;
+    0 (default) disables it, as in the paper, which merges only overlapping curves.
+    Measured with 0.3 (docs/algorithm-choices.md): half the landmarks, mixed accuracy."""
+    merge_continuation_tol_m: float = 0.03
+    """choice: a continuation merge must stay this close to both curves."""
     max_fit_rms_m: float = 0.06
     """choice: a new landmark whose fit residual RMS exceeds this is not created."""
     max_clusters: int = 32
@@ -115,12 +121,14 @@ def validate(cfg: SlamConfig, source: str = "") -> None:
            source)
     for name in ("rho_min_m", "rho_max_m", "sigma_min_m", "sigma_max_m", "divergence_k",
                  "cluster_radius_m", "merge_gamma_m", "range_noise_std_m", "gate_chi2",
-                 "wheelbase_m", "metres_per_count", "max_range_m", "max_fit_rms_m"):
+                 "wheelbase_m", "metres_per_count", "max_range_m", "max_fit_rms_m",
+                 "merge_continuation_tol_m"):
         val = getattr(cfg, name)
         _check(isinstance(val, int | float) and math.isfinite(val) and val > 0, name,
                f"expected a finite number > 0, got {val!r}", source)
-    for name in ("merge_min_overlap_m", "wheel_slip_std", "shape_noise_std_m", "position_noise_std_m",
-                 "heading_noise_std_rad", "min_range_m", "min_incidence_sin"):
+    for name in ("merge_min_overlap_m", "merge_gap_m", "wheel_slip_std", "shape_noise_std_m",
+                 "position_noise_std_m", "heading_noise_std_rad", "min_range_m",
+                 "min_incidence_sin"):
         val = getattr(cfg, name)
         _check(isinstance(val, int | float) and math.isfinite(val) and val >= 0, name,
                f"expected a finite number >= 0, got {val!r}", source)

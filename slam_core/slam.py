@@ -374,6 +374,43 @@ class PolySlam:
                 gamma = self._overlap_error_of_slot_on(slot, fit)
             if gamma is not None and gamma < best_gamma:
                 best, best_gamma = slot, gamma
+        if best is None and self.config.merge_gap_m > 0:
+            best = self._continuation_candidate(fit, np.flatnonzero(near), exclude)
+        return best
+
+    def _continuation_candidate(self, fit: PolyFit, slots: np.ndarray, exclude: int
+                                ) -> int | None:
+        """A landmark that ``fit`` continues across a short gap (choice, not in the paper).
+
+        The paper merges only overlapping polynomials, so a wall seen in pieces stays in
+        pieces.  Here two curves whose nearest endpoints are within ``merge_gap_m`` are
+        merged when one polynomial through eps_M points of each stays within
+        ``merge_continuation_tol_m`` of both curves.
+        """
+        cfg, lm = self.config, self.landmarks
+        ends_a = sample_curve(fit.axis, fit.xi_ref, fit.shape, fit.c0, fit.domain, 2)
+        dense_a = sample_curve(fit.axis, fit.xi_ref, fit.shape, fit.c0, fit.domain, 21)
+        best, best_err = None, cfg.merge_continuation_tol_m
+        for slot in slots:
+            slot = int(slot)
+            if slot == exclude:
+                continue
+            c0 = self.ekf.x[3 + slot]
+            ends_b = lm.curve_points(slot, c0, 2)
+            gap = np.min(np.hypot(*(ends_a[:, None, :] - ends_b[None, :, :]).transpose(2, 0, 1)))
+            if gap > cfg.merge_gap_m:
+                continue
+            dense_b = lm.curve_points(slot, c0, 21)
+            pts = np.vstack([dense_a[:: 20 // (cfg.eps_bad - 1) or 1], lm.curve_points(
+                slot, c0, cfg.eps_bad)])
+            merged = fit_polynomial(pts, np.ones(len(pts)), cfg.degree)
+            both = np.vstack([dense_a, dense_b])
+            w = both[:, merged.axis] - merged.xi_ref
+            err = np.abs(polyval(merged.shape, merged.c0, w) - both[:, 1 - merged.axis]) / \
+                np.sqrt(1.0 + polyder(merged.shape, w) ** 2)
+            worst = float(err.max())
+            if worst < best_err:
+                best, best_err = slot, worst
         return best
 
     def _overlap_error_of_slot_on(self, slot: int, fit: PolyFit) -> float | None:

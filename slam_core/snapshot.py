@@ -1,0 +1,336 @@
+"""PolySlam <-> plain data, and a self-checking byte container for it.  No file I/O.
+
+:func:`slam_to_plain` copies every piece of mutable state of a
+:class:`~slam_core.slam.PolySlam` into a flat ``dict[str, numpy.ndarray]`` (scalars are
+0-d arrays); :func:`slam_from_plain` builds a new filter from such a dict, after checking
+every key, dtype, shape and range against the configuration.  Restoring reproduces the
+filter exactly: stepping the restored filter gives bit-identical estimates
+(``tests/test_daemon_snapshot.py``).
+
+:func:`encode` packs plain arrays plus JSON metadata into bytes, :func:`decode` unpacks
+them; the layout (all integers little-endian)::
+
+    offset   size  field
+    0        8     magic b"PSLAMSNP"
+    8        4     format version (u32), FORMAT_VERSION
+    12       8     body length B (u64)
+    20       B     body: u32 header length H, H bytes of UTF-8 JSON header, array data
+    20 + B   32    SHA-256 of bytes 0 .. 20 + B
+
+The JSON header is ``{"meta": {...}, "arrays": [{"name", "dtype", "shape", "offset",
+"nbytes"}, ...]}``; offsets count from the start of the array data.  What the filter state
+*is* is identified by :func:`state_digest` (SHA-256 over names, dtypes, shapes and bytes of
+the plain arrays) and which filter parameters it belongs to by :func:`config_fingerprint`.
+
+Errors::
+
+    PolyslamError
+     └── SnapshotError (ValueError)     bytes or plain data that cannot be restored
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import struct
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from slam_core.config import SlamConfig
+from slam_core.errors import PolyslamError
+from slam_core.slam import PolySlam
+
+MAGIC = b"PSLAMSNP"
+FORMAT_VERSION = 1
+_PREFIX = struct.Struct("<8sIQ")
+_DIGEST_BYTES = 32
+_ALLOWED_DTYPES = ("<f8", "<i8", "|i1")
+
+
+class SnapshotError(PolyslamError, ValueError):
+    """A snapshot (bytes or plain data) is corrupt, truncated or does not fit the filter."""
+
+
+# ---------------------------------------------------------------------- PolySlam <-> plain
+def slam_to_plain(slam: PolySlam) -> dict[str, np.ndarray]:
+    """Copy of the filter's complete mutable state.
+
+    Keys: ``ekf.x`` (N,), ``ekf.P`` (N, N), N = 3 + n landmarks; ``lm.*`` the first n rows
+    of each :class:`~slam_core.landmarks.LandmarkStore` array and ``lm.next_id``;
+    ``cl.*`` the whole :class:`~slam_core.clusters.ClusterSet` (empty clusters included:
+    their ``last_step`` decides which slot is reused); ``step_count``, ``map_full_events``.
+    """
+    lm, cl, ekf = slam.landmarks, slam.clusters, slam.ekf
+    n = lm.count
+    if ekf.n_landmarks != n:  # pragma: no cover - an invariant of PolySlam
+        raise SnapshotError(f"filter has {ekf.n_landmarks} c0 slots but {n} landmarks")
+    plain = {
+        "ekf.x": ekf.x.copy(),
+        "ekf.P": ekf.P.copy(),
+        "lm.axis": lm.axis[:n].copy(),
+        "lm.xi_ref": lm.xi_ref[:n].copy(),
+        "lm.shape": lm.shape[:n].copy(),
+        "lm.domain": lm.domain[:n].copy(),
+        "lm.ids": lm.ids[:n].copy(),
+        "lm.revision": lm.revision[:n].copy(),
+        "lm.created_step": lm.created_step[:n].copy(),
+        "lm.qbad": lm.qbad[:n].copy(),
+        "lm.qbad_count": lm.qbad_count[:n].copy(),
+        "lm.next_id": np.array(lm.next_id, np.int64),
+        "cl.points": cl.points.copy(),
+        "cl.count": cl.count.copy(),
+        "cl.last_step": cl.last_step.copy(),
+        "step_count": np.array(slam.step_count, np.int64),
+        "map_full_events": np.array(slam.map_full_events, np.int64),
+    }
+    return plain
+
+
+def _expected_layout(config: SlamConfig, n: int) -> dict[str, tuple[str, tuple[int, ...]]]:
+    """dtype and shape of every plain key for ``n`` landmarks."""
+    dim = 3 + n
+    f8, i8, i1 = "<f8", "<i8", "|i1"
+    capacity = config.eps_cluster + 1
+    return {
+        "ekf.x": (f8, (dim,)),
+        "ekf.P": (f8, (dim, dim)),
+        "lm.axis": (i1, (n,)),
+        "lm.xi_ref": (f8, (n,)),
+        "lm.shape": (f8, (n, config.degree)),
+        "lm.domain": (f8, (n, 2)),
+        "lm.ids": (i8, (n,)),
+        "lm.revision": (i8, (n,)),
+        "lm.created_step": (i8, (n,)),
+        "lm.qbad": (f8, (n, config.eps_bad + 1, 3)),
+        "lm.qbad_count": (i8, (n,)),
+        "lm.next_id": (i8, ()),
+        "cl.points": (f8, (config.max_clusters, capacity, 3)),
+        "cl.count": (i8, (config.max_clusters,)),
+        "cl.last_step": (i8, (config.max_clusters,)),
+        "step_count": (i8, ()),
+        "map_full_events": (i8, ()),
+    }
+
+
+def _check(cond: bool, key: str, problem: str) -> None:
+    if not cond:
+        raise SnapshotError(f"{key}: {problem}")
+
+
+def slam_from_plain(plain: Mapping[str, np.ndarray], config: SlamConfig) -> PolySlam:
+    """A new filter holding ``plain`` (from :func:`slam_to_plain`) under ``config``.
+
+    Everything is checked before anything is built, so a bad snapshot never gives a half
+    restored filter.  Raises :class:`SnapshotError` naming the offending key.
+    """
+    x = plain.get("ekf.x")
+    _check(isinstance(x, np.ndarray) and x.ndim == 1 and len(x) >= 3, "ekf.x",
+           "missing or not a 1-d array of at least 3 values")
+    n = len(x) - 3
+    _check(n <= config.max_landmarks, "ekf.x",
+           f"{n} landmarks exceed max_landmarks = {config.max_landmarks}")
+    layout = _expected_layout(config, n)
+    missing = sorted(set(layout) - set(plain))
+    extra = sorted(set(plain) - set(layout))
+    _check(not missing, missing[0] if missing else "", "missing")
+    _check(not extra, extra[0] if extra else "", "unexpected key")
+    arrays: dict[str, np.ndarray] = {}
+    for key, (dtype, shape) in layout.items():
+        arr = np.asarray(plain[key])
+        _check(arr.dtype == np.dtype(dtype), key, f"dtype {arr.dtype}, expected {np.dtype(dtype)}")
+        _check(arr.shape == shape, key, f"shape {arr.shape}, expected {shape}")
+        arrays[key] = arr
+    for key in ("ekf.x", "ekf.P", "lm.xi_ref", "lm.shape", "lm.domain", "lm.qbad", "cl.points"):
+        _check(bool(np.all(np.isfinite(arrays[key]))), key, "non-finite values")
+    P = arrays["ekf.P"]
+    _check(bool(np.all(np.diag(P) >= 0.0)), "ekf.P", "negative variance on the diagonal")
+    _check(bool(np.all(np.isin(arrays["lm.axis"], (0, 1)))), "lm.axis", "values other than 0, 1")
+    _check(bool(np.all(arrays["lm.domain"][:, 0] <= arrays["lm.domain"][:, 1])), "lm.domain",
+           "start after end")
+    qc = arrays["lm.qbad_count"]
+    _check(bool(np.all((qc >= 0) & (qc <= config.eps_bad + 1))), "lm.qbad_count", "out of range")
+    cc = arrays["cl.count"]
+    _check(bool(np.all((cc >= 0) & (cc <= config.eps_cluster + 1))), "cl.count", "out of range")
+    ids = arrays["lm.ids"]
+    next_id = int(arrays["lm.next_id"])
+    _check(len(set(ids.tolist())) == n and bool(np.all((ids >= 1) & (ids < next_id))),
+           "lm.ids", "not unique positive ids below lm.next_id")
+    step = int(arrays["step_count"])
+    _check(step >= 0, "step_count", "negative")
+    _check(int(arrays["map_full_events"]) >= 0, "map_full_events", "negative")
+
+    slam = PolySlam(config)
+    ekf, lm, cl = slam.ekf, slam.landmarks, slam.clusters
+    ekf.n_landmarks = n
+    ekf.x[:] = arrays["ekf.x"]
+    ekf.P[:, :] = P
+    lm.count = n
+    lm.next_id = next_id
+    for name in ("axis", "xi_ref", "shape", "domain", "ids", "revision", "created_step", "qbad",
+                 "qbad_count"):
+        getattr(lm, name)[:n] = arrays[f"lm.{name}"]
+    cl.points[:] = arrays["cl.points"]
+    cl.count[:] = cc
+    cl.last_step[:] = arrays["cl.last_step"]
+    slam.step_count = step
+    slam.map_full_events = int(arrays["map_full_events"])
+    return slam
+
+
+# ---------------------------------------------------------------------- identities
+def _canonical(arr: np.ndarray) -> np.ndarray:
+    """C-contiguous, little-endian."""
+    return np.asarray(arr).astype(arr.dtype.newbyteorder("<"), order="C", copy=False)
+
+
+def state_digest(plain: Mapping[str, np.ndarray]) -> str:
+    """SHA-256 (hex) of the plain state: names, dtypes, shapes and bytes, in name order.
+
+    Two filters with the same digest produce the same estimates from the same inputs.
+    """
+    h = hashlib.sha256()
+    for key in sorted(plain):
+        arr = _canonical(np.asarray(plain[key]))
+        h.update(f"{key}|{arr.dtype.str}|{arr.shape}|".encode())
+        h.update(arr.tobytes())
+    return h.hexdigest()
+
+
+def config_to_plain(config: SlamConfig) -> dict[str, Any]:
+    """The configuration as JSON-ready values (SI units, radians; tuples become lists)."""
+    def plain(value: Any) -> Any:
+        if isinstance(value, tuple):
+            return [plain(v) for v in value]
+        return value
+    return {f.name: plain(getattr(config, f.name)) for f in dataclasses.fields(SlamConfig)}
+
+
+def config_from_plain(values: Mapping[str, Any]) -> SlamConfig:
+    """Inverse of :func:`config_to_plain`; raises :class:`SnapshotError`."""
+    def frozen(value: Any) -> Any:
+        if isinstance(value, list):
+            return tuple(frozen(v) for v in value)
+        return value
+    known = {f.name for f in dataclasses.fields(SlamConfig)}
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise SnapshotError(f"slam configuration: unknown field {unknown[0]!r}")
+    try:
+        return SlamConfig(**{k: frozen(v) for k, v in values.items()})
+    except (TypeError, ValueError) as err:  # ConfigError is a ValueError
+        raise SnapshotError(f"slam configuration: {err}") from err
+
+
+def config_fingerprint(config: SlamConfig) -> str:
+    """SHA-256 (hex, first 16 digits) of every filter parameter: equal fingerprints mean
+    a state saved under one configuration means the same under the other."""
+    text = json.dumps(config_to_plain(config), sort_keys=True, allow_nan=False)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+# ---------------------------------------------------------------------- bytes
+def encode(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any]) -> bytes:
+    """Plain arrays and JSON-serialisable ``meta`` -> snapshot bytes (layout above)."""
+    directory = []
+    blobs = []
+    offset = 0
+    for name in sorted(arrays):
+        arr = _canonical(np.asarray(arrays[name]))
+        if arr.dtype.str not in _ALLOWED_DTYPES:
+            raise SnapshotError(f"{name}: dtype {arr.dtype} cannot be stored")
+        data = arr.tobytes()
+        directory.append({"name": name, "dtype": arr.dtype.str, "shape": list(arr.shape),
+                          "offset": offset, "nbytes": len(data)})
+        blobs.append(data)
+        offset += len(data)
+    header = json.dumps({"meta": dict(meta), "arrays": directory}, sort_keys=True,
+                        allow_nan=False).encode()
+    body = struct.pack("<I", len(header)) + header + b"".join(blobs)
+    head = _PREFIX.pack(MAGIC, FORMAT_VERSION, len(body)) + body
+    return head + hashlib.sha256(head).digest()
+
+
+def decode(data: bytes) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Snapshot bytes -> (plain arrays, meta).
+
+    Checks, in this order: magic, format version, length (truncation), SHA-256, header.
+    Raises :class:`SnapshotError` with a message saying which check failed.
+    """
+    if len(data) < _PREFIX.size:
+        raise SnapshotError(f"truncated: {len(data)} bytes, shorter than the {_PREFIX.size}-byte "
+                            f"prefix")
+    magic, version, body_len = _PREFIX.unpack_from(data)
+    if magic != MAGIC:
+        raise SnapshotError(f"not a polyslam snapshot (magic {magic!r})")
+    if version != FORMAT_VERSION:
+        raise SnapshotError(f"format version {version}, this polyslam reads version "
+                            f"{FORMAT_VERSION}")
+    expected = _PREFIX.size + body_len + _DIGEST_BYTES
+    if len(data) != expected:
+        kind = "truncated" if len(data) < expected else "trailing bytes"
+        raise SnapshotError(f"{kind}: {len(data)} bytes, the prefix announces {expected}")
+    head = data[:-_DIGEST_BYTES]
+    if hashlib.sha256(head).digest() != data[-_DIGEST_BYTES:]:
+        raise SnapshotError("checksum mismatch (corrupt)")
+    body = memoryview(head)[_PREFIX.size:]
+    try:
+        (header_len,) = struct.unpack_from("<I", body)
+        header = json.loads(bytes(body[4:4 + header_len]).decode())
+        meta, directory = header["meta"], header["arrays"]
+        start = 4 + header_len
+        arrays: dict[str, np.ndarray] = {}
+        for entry in directory:
+            dtype = entry["dtype"]
+            if dtype not in _ALLOWED_DTYPES:
+                raise SnapshotError(f"{entry['name']}: dtype {dtype} not allowed")
+            shape = tuple(int(s) for s in entry["shape"])
+            lo = start + int(entry["offset"])
+            hi = lo + int(entry["nbytes"])
+            if hi > len(body) or int(np.prod(shape)) * np.dtype(dtype).itemsize != hi - lo:
+                raise SnapshotError(f"{entry['name']}: size does not match its shape")
+            arrays[entry["name"]] = np.frombuffer(body[lo:hi], dtype).reshape(shape).copy()
+    except SnapshotError:
+        raise
+    except (KeyError, TypeError, ValueError, struct.error, UnicodeDecodeError) as err:
+        # only reachable when the checksum matched a malformed body written by a bug
+        raise SnapshotError(f"malformed header: {err}") from err
+    if not isinstance(meta, dict):
+        raise SnapshotError("malformed header: meta is not an object")
+    return arrays, meta
+
+
+def snapshot_bytes(slam: PolySlam, meta: Mapping[str, Any]) -> tuple[bytes, str]:
+    """:func:`encode` of the filter, with ``digest`` and ``fingerprint`` added to the meta.
+
+    Returns (bytes, state digest).
+    """
+    plain = slam_to_plain(slam)
+    digest = state_digest(plain)
+    full = dict(meta)
+    full.update(digest=digest, fingerprint=config_fingerprint(slam.config),
+                format_version=FORMAT_VERSION)
+    return encode(plain, full), digest
+
+
+def restore(data: bytes, config: SlamConfig) -> tuple[PolySlam, dict[str, Any]]:
+    """Inverse of :func:`snapshot_bytes`: the filter and its meta.
+
+    Besides :func:`decode`'s checks: the configuration fingerprint must match ``config``
+    and the restored state must have the digest recorded in the meta.
+    """
+    arrays, meta = decode(data)
+    fingerprint = config_fingerprint(config)
+    if meta.get("fingerprint") != fingerprint:
+        raise SnapshotError(f"made with another filter configuration (fingerprint "
+                            f"{meta.get('fingerprint')}, this configuration {fingerprint})")
+    if state_digest(arrays) != meta.get("digest"):
+        raise SnapshotError("state digest does not match the recorded one")
+    return slam_from_plain(arrays, config), meta
+
+
+__all__ = ["FORMAT_VERSION", "MAGIC", "SnapshotError", "config_fingerprint", "config_from_plain",
+           "config_to_plain", "decode", "encode", "restore", "slam_from_plain", "slam_to_plain",
+           "snapshot_bytes", "state_digest"]
