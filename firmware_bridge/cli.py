@@ -10,7 +10,7 @@ import sys
 from slam_core.errors import InputFileError
 
 #: command modules under firmware_bridge.commands, in --help order
-COMMAND_MODULES = ("simulate", "bench", "mock_serial")
+COMMAND_MODULES = ("simulate", "bench", "mock_serial", "mock_world", "run", "status", "replay")
 
 EXIT_BAD_INPUT = 2
 

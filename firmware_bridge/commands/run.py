@@ -1,0 +1,86 @@
+"""``polyslam run``: the onboard daemon of one robot (docs/daemon.md, docs/deploy.md)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import logging
+import signal
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from firmware_bridge.daemon.config import DaemonConfig
+
+DESCRIPTION = """\
+Run one robot: each period read the encoders and the ultrasound sensors, step the
+polynomial EKF SLAM, command the wheels from the motion plan (IR proximity overrides it),
+log the raw data, snapshot the filter every N steps and at shutdown, and resume from the
+snapshot on start.  Under systemd (Type=notify) it sends READY=1 once the robot answers
+and WATCHDOG=1 every period.  SIGTERM / SIGINT: stop the wheels, snapshot, exit 0.
+
+exit status: 0 stopped (signal, end of the plan, --max-steps); 1 an unexpected error
+(after stopping the wheels); 2 a bad configuration file, a refused snapshot or a state
+directory in use.
+"""
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("run", help="run the onboard SLAM daemon of one robot",
+                       description=DESCRIPTION,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", metavar="FILE", type=Path, required=True,
+                   help="robot TOML file (example: deploy/robot.example.toml)")
+    p.add_argument("--max-steps", type=int, default=None, metavar="N",
+                   help="stop once the map has N steps (overrides [loop] max_steps)")
+    p.add_argument("--check", action="store_true",
+                   help="only validate the configuration, print a summary and exit")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from firmware_bridge.daemon.config import load_daemon_config
+    from firmware_bridge.daemon.loop import Daemon
+    from firmware_bridge.daemon.state import StateDirError
+
+    cfg = load_daemon_config(args.config)  # DaemonConfigError -> exit 2 (cli.main)
+    if args.max_steps is not None:
+        if args.max_steps < 0:
+            print("polyslam: error: --max-steps must be >= 0", file=sys.stderr)
+            return 2
+        cfg = dataclasses.replace(cfg, loop=dataclasses.replace(cfg.loop,
+                                                                max_steps=args.max_steps))
+    if args.check:
+        print(describe(cfg))
+        return 0
+    if args.verbose == 0:
+        logging.getLogger("firmware_bridge.daemon").setLevel(logging.INFO)
+    daemon = Daemon(cfg)
+    previous = {sig: signal.signal(sig, lambda signum, _frame: daemon.request_stop(
+        signal.Signals(signum).name)) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        reason = daemon.run()
+    except StateDirError as err:
+        print(f"polyslam: error: {err}", file=sys.stderr)
+        return 2
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    print(f"polyslam run: {cfg.robot_id} stopped at step {daemon.slam.step_count} ({reason})",
+          file=sys.stderr)
+    return 0
+
+
+def describe(cfg: DaemonConfig) -> str:
+    """One paragraph about a validated configuration (``--check``)."""
+    m = cfg.motion
+    plan = (f"schedule of {len(m.schedule)} steps from {m.schedule_source}, then {m.at_end}"
+            if m.plan == "schedule" else m.plan)
+    return (f"{cfg.source}: configuration OK\n"
+            f"  robot {cfg.robot_id} on {cfg.serial.url} ({cfg.serial.baudrate} baud, timeout "
+            f"{cfg.serial.timeout_s} s, {cfg.serial.retries} retries)\n"
+            f"  period {cfg.loop.period_s} s, ultrasound {list(cfg.sensors.ultrasound)}, "
+            f"plan: {plan}\n"
+            f"  IR stop below {cfg.safety.ir_stop_m} m; state in {cfg.state.dir} (snapshot every "
+            f"{cfg.state.snapshot_every} steps, step log {'on' if cfg.state.step_log else 'off'})")

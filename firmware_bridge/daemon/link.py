@@ -1,0 +1,203 @@
+"""The serial link to the robot: every exchange of the daemon with the Khepera III.
+
+:class:`RobotLink` wraps one :class:`drivers.khepera3.Khepera3`.  It never raises a
+:class:`~drivers.errors.KheperaError`: failures (after the driver's own retries) are
+counted and reported in the return values, and the next :meth:`RobotLink.bring_up`
+starts again from a known state:
+
+    bring_up()   open the driver if needed, *stop the wheels*, enable the ultrasound sensors
+    sense()      R (encoders), then G,n per enabled sensor, then N (IR); stops at a failed R
+    command()    D (wheel speeds)
+
+After any failed call :attr:`RobotLink.needs_bring_up` is set, so the first command the
+robot receives once it answers again is a stop.  Reading the encoders first and the
+ultrasound after means the ranges are up to one read sequence (about 24 ms at 115200 baud)
+younger than the encoder reading the filter predicts with; at 0.05 m/s that is ~1 mm.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drivers.khepera3 import Khepera3, KheperaError, LinkSettings, LinkStats
+from firmware_bridge.daemon.config import SensorConfig, SerialConfig
+
+log = logging.getLogger(__name__)
+
+#: LinkStats fields (the driver's counters), summed over every driver instance.
+DRIVER_COUNTERS = tuple(f.name for f in dataclasses.fields(LinkStats))
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What one period's reads returned."""
+
+    counts: tuple[int, int] | None
+    """Encoder counters (left, right); ``None`` when ``R`` failed (nothing else was read)."""
+    ranges_m: np.ndarray = field(default_factory=lambda: np.full(5, np.nan))
+    """(5,) first echo of US1..US5 (m); ``nan`` = no echo, sensor not enabled, or failed."""
+    ir_m: tuple[float, ...] | None = None
+    """IR0..IR8 distances (m, ``inf`` = nothing within 0.445 m); ``None`` when ``N`` failed."""
+    failed_calls: int = 0
+    io_s: float = 0.0
+    """Time spent in the reads (s, loop clock)."""
+
+
+class RobotLink:
+    """One robot on a serial link (see the module docstring).
+
+    Parameters
+    ----------
+    serial, sensors
+        Link settings and the sensors to read.
+    clock
+        Monotonic time (s) used to time the I/O; the loop's clock.
+    open_driver
+        Factory of the driver (tests hand in a prepared port); default: open
+        ``serial.url`` with the configured :class:`~drivers.khepera3.LinkSettings`.
+    """
+
+    def __init__(self, serial: SerialConfig, sensors: SensorConfig, *,
+                 clock: Callable[[], float] = time.monotonic,
+                 open_driver: Callable[[], Khepera3] | None = None) -> None:
+        self.serial, self.sensors, self._clock = serial, sensors, clock
+        settings = LinkSettings(baudrate=serial.baudrate, timeout_s=serial.timeout_s,
+                                retries=serial.retries, firmware=serial.firmware)
+        self._open = open_driver or (lambda: Khepera3(serial.url, settings))
+        self.driver: Khepera3 | None = None
+        self.needs_bring_up = True
+        self._retired = LinkStats()
+        self.failed_calls = 0
+        """Calls that failed after all retries (or could not be made: no driver)."""
+        self.bring_ups = 0
+        self.open_failures = 0
+        self.last_error = ""
+
+    # ------------------------------------------------------------------ state
+    @property
+    def metres_per_count(self) -> float:
+        if self.driver is None:
+            raise RuntimeError("no driver yet: bring the link up first")
+        return self.driver.units.metres_per_count
+
+    @property
+    def max_speed_mps(self) -> float:
+        return self.driver.units.max_speed_mps if self.driver is not None else 0.0
+
+    def counters(self) -> dict[str, int]:
+        """Driver counters (all instances) plus the link's own."""
+        current = self.driver.stats_snapshot() if self.driver is not None else LinkStats()
+        out = {name: getattr(self._retired, name) + getattr(current, name)
+               for name in DRIVER_COUNTERS}
+        out.update(failed_calls=self.failed_calls, bring_ups=self.bring_ups,
+                   open_failures=self.open_failures)
+        return out
+
+    def _failed(self, what: str, err: Exception) -> None:
+        self.failed_calls += 1
+        self.needs_bring_up = True
+        self.last_error = f"{what}: {err}"
+        log.debug("%s failed: %s", what, err)
+
+    # ------------------------------------------------------------------ calls
+    def open(self) -> bool:
+        """Create the driver if there is none (opens the port, asks the firmware version)."""
+        if self.driver is None:
+            try:
+                self.driver = self._open()
+            except KheperaError as err:
+                self.open_failures += 1
+                self.last_error = f"open {self.serial.url}: {err}"
+                log.debug("cannot open %s: %s", self.serial.url, err)
+                return False
+        return True
+
+    def bring_up(self) -> bool:
+        """Open the driver if needed, stop the wheels, configure the ultrasound sensors."""
+        if not self.open():
+            return False
+        assert self.driver is not None
+        try:
+            self.driver.stop()
+            self.driver.configure_ultrasound(self.sensors.ultrasound_mask)
+        except KheperaError as err:
+            self._failed("bring-up", err)
+            return False
+        self.bring_ups += 1
+        self.needs_bring_up = False
+        return True
+
+    def sense(self) -> Observation:
+        """Encoders, then the enabled ultrasound sensors, then IR (see the module docstring)."""
+        t0 = self._clock()
+        driver = self.driver
+        if driver is None:
+            self.failed_calls += 1
+            return Observation(None)
+        try:
+            enc = driver.read_encoders()
+        except KheperaError as err:
+            self._failed("R", err)
+            return Observation(None, failed_calls=1, io_s=self._clock() - t0)
+        failed = 0
+        ranges = np.full(5, np.nan)
+        for sensor in self.sensors.ultrasound:
+            try:
+                echoes = driver.read_ultrasound(sensor).echoes
+            except KheperaError as err:
+                self._failed(f"G,{sensor}", err)
+                failed += 1
+                continue
+            if echoes:
+                ranges[sensor - 1] = echoes[0].distance_m
+        ir: tuple[float, ...] | None = None
+        try:
+            ir = driver.read_proximity().distances_m
+        except KheperaError as err:
+            self._failed("N", err)
+            failed += 1
+        return Observation((enc.left_counts, enc.right_counts), ranges, ir, failed,
+                           self._clock() - t0)
+
+    def command(self, left_mps: float, right_mps: float) -> bool:
+        """Set the wheel speeds (clipped to the device maximum); False when it failed."""
+        if self.driver is None:
+            self.failed_calls += 1
+            return False
+        vmax = self.driver.units.max_speed_mps
+        left = math.copysign(min(abs(left_mps), vmax), left_mps)
+        right = math.copysign(min(abs(right_mps), vmax), right_mps)
+        try:
+            self.driver.set_speed(left, right)
+        except KheperaError as err:
+            self._failed("D", err)
+            return False
+        return True
+
+    def stop(self) -> bool:
+        """Stop the wheels (one call, with the driver's retries); False when it failed."""
+        if self.driver is None:
+            return False
+        try:
+            self.driver.stop()
+        except KheperaError as err:
+            self._failed("stop", err)
+            return False
+        return True
+
+    def close(self) -> None:
+        """Close the driver (idempotent).  Does not stop the wheels: call :meth:`stop`."""
+        if self.driver is not None:
+            stats = self.driver.stats_snapshot()
+            for name in DRIVER_COUNTERS:
+                setattr(self._retired, name, getattr(self._retired, name) + getattr(stats, name))
+            self.driver.close()
+            self.driver = None
+        self.needs_bring_up = True

@@ -1,0 +1,211 @@
+"""The state directory: snapshots written atomically, read back only when they are ours.
+
+    <state dir>/snapshot.bin     latest snapshot (slam_core.snapshot container)
+    <state dir>/steps.log        step log (firmware_bridge.daemon.steplog)
+    <state dir>/status.json      status, rewritten every period (firmware_bridge.daemon.status)
+    <state dir>/lock             flock held by the running daemon (its pid inside)
+
+Writing (:meth:`StateStore.save`): temp file in the same directory, ``fsync`` it, rename
+over ``snapshot.bin``, ``fsync`` the directory.  A kill at any point leaves either the old
+or the new snapshot, never a mix; a leftover temp file is removed at the next start.
+
+Reading (:meth:`StateStore.load`) refuses -- with one message naming the file and the
+reason -- a snapshot that is truncated, corrupt (SHA-256), of another format version,
+of another robot, or made under another filter configuration (fingerprint of every
+``[slam]`` parameter), and a state that does not fit the configuration.  Nothing is
+restored unless every check passed.  A refused file is never deleted: with
+``on_bad_snapshot = "refuse"`` (default) the daemon stops with exit status 2 and leaves it
+in place; with ``"move-aside"`` it is renamed ``snapshot.bin.refused-<UTC time>`` and a new
+map is started.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import logging
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+from slam_core import snapshot
+from slam_core.config import SlamConfig
+from slam_core.errors import InputFileError, PolyslamError
+from slam_core.slam import PolySlam
+
+log = logging.getLogger(__name__)
+
+SNAPSHOT_FILE = "snapshot.bin"
+STEPLOG_FILE = "steps.log"
+STATUS_FILE = "status.json"
+LOCK_FILE = "lock"
+
+
+class SnapshotRefused(InputFileError):
+    """The snapshot on disk is not one this daemon may resume from (file left in place)."""
+
+
+class StateDirError(PolyslamError, OSError):
+    """The state directory cannot be used (not writable, or in use by another daemon)."""
+
+
+def write_atomic(path: Path, data: bytes, *, durable: bool = True) -> None:
+    """Replace ``path`` by ``data`` in one rename; ``durable``: fsync file and directory."""
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o640)
+    try:
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view):]
+        if durable:
+            os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
+    if durable:
+        fsync_dir(path.parent)
+
+
+def fsync_dir(directory: Path) -> None:
+    fd = os.open(directory, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+class StateStore:
+    """Snapshots of one robot's filter in one directory (see the module docstring)."""
+
+    def __init__(self, directory: Path, robot_id: str, config: SlamConfig,
+                 on_bad_snapshot: str = "refuse") -> None:
+        self.dir = Path(directory)
+        self.robot_id, self.config, self.on_bad_snapshot = robot_id, config, on_bad_snapshot
+        self.fingerprint = snapshot.config_fingerprint(config)
+        self._lock_fd: int | None = None
+
+    @property
+    def snapshot_path(self) -> Path:
+        return self.dir / SNAPSHOT_FILE
+
+    @property
+    def steplog_path(self) -> Path:
+        return self.dir / STEPLOG_FILE
+
+    @property
+    def status_path(self) -> Path:
+        return self.dir / STATUS_FILE
+
+    # ------------------------------------------------------------------ lifetime
+    def open(self) -> None:
+        """Create the directory, take its lock, remove temp files of a killed predecessor."""
+        try:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            fd = os.open(self.dir / LOCK_FILE, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o640)
+        except OSError as err:
+            raise StateDirError(f"{self.dir}: cannot use the state directory: "
+                                f"{err.strerror or err}") from err
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise StateDirError(f"{self.dir}: in use by another polyslam run (pid {holder})") \
+                from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self._lock_fd = fd
+        for stale in self.dir.glob(".*.tmp-*"):
+            with contextlib.suppress(OSError):
+                stale.unlink()
+                log.info("removed %s (left by an interrupted write)", stale)
+
+    def close(self) -> None:
+        if self._lock_fd is not None:
+            os.close(self._lock_fd)
+            self._lock_fd = None
+
+    def __enter__(self) -> StateStore:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ snapshots
+    def encode(self, slam: PolySlam, meta: dict[str, Any]) -> tuple[bytes, str]:
+        """Snapshot bytes of ``slam`` with ``meta`` (robot id and the filter configuration
+        added), and the state digest."""
+        return snapshot.snapshot_bytes(slam, {**meta, "robot_id": self.robot_id,
+                                              "slam": snapshot.config_to_plain(slam.config)})
+
+    def write(self, data: bytes) -> None:
+        """Put ``data`` (from :meth:`encode`) in place atomically and durably."""
+        write_atomic(self.snapshot_path, data)
+
+    def save(self, slam: PolySlam, meta: dict[str, Any]) -> str:
+        """:meth:`encode` then :meth:`write`; returns the state digest."""
+        data, digest = self.encode(slam, meta)
+        self.write(data)
+        return digest
+
+    def load(self) -> tuple[PolySlam, dict[str, Any]] | None:
+        """The filter and meta of the snapshot, ``None`` when there is none (or it was
+        moved aside).  Raises :class:`SnapshotRefused` (see the module docstring)."""
+        path = self.snapshot_path
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            return None
+        except OSError as err:
+            return self._refuse(f"cannot read: {err.strerror or err}")
+        try:
+            arrays, meta = snapshot.decode(data)
+        except snapshot.SnapshotError as err:
+            return self._refuse(str(err))
+        if meta.get("robot_id") != self.robot_id:
+            return self._refuse(f"snapshot of robot {meta.get('robot_id')!r}, this is robot "
+                                f"{self.robot_id!r}")
+        if meta.get("fingerprint") != self.fingerprint:
+            changed = _config_changes(meta.get("slam"), self.config)
+            return self._refuse(f"made with another [slam] configuration (fingerprint "
+                                f"{meta.get('fingerprint')}, now {self.fingerprint}"
+                                + (f"; {changed}" if changed else "") + ")")
+        if snapshot.state_digest(arrays) != meta.get("digest"):
+            return self._refuse("state digest does not match the recorded one")
+        try:
+            slam = snapshot.slam_from_plain(arrays, self.config)
+        except snapshot.SnapshotError as err:
+            return self._refuse(f"state does not fit the configuration: {err}")
+        return slam, meta
+
+    def _refuse(self, reason: str) -> None:
+        path = self.snapshot_path
+        if self.on_bad_snapshot == "move-aside":
+            stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+            target = path.with_name(f"{path.name}.refused-{stamp}")
+            n = 1
+            while target.exists():
+                n += 1
+                target = path.with_name(f"{path.name}.refused-{stamp}-{n}")
+            os.replace(path, target)
+            log.warning("%s: snapshot refused (%s); moved to %s, starting a new map",
+                        path, reason, target.name)
+            return None
+        raise SnapshotRefused(
+            f"{path}: snapshot refused: {reason}; left in place (move it away to start a new "
+            f"map, or set [state] on_bad_snapshot = \"move-aside\")")
+
+
+def _config_changes(saved: Any, config: SlamConfig, limit: int = 4) -> str:
+    """``key: old -> new`` for the parameters that differ (a software update may add
+    parameters: they show as ``(none)`` on the old side)."""
+    if not isinstance(saved, dict):
+        return ""
+    now = snapshot.config_to_plain(config)
+    keys = sorted(k for k in set(saved) | set(now) if saved.get(k, ...) != now.get(k, ...))
+    parts = [f"{k}: {saved.get(k, '(none)')!r} -> {now.get(k, '(none)')!r}" for k in keys[:limit]]
+    if len(keys) > limit:
+        parts.append(f"and {len(keys) - limit} more")
+    return ", ".join(parts)
