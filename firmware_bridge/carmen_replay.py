@@ -44,7 +44,6 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from mock_hw.carmen import CarmenLog, LaserScan, read_carmen
@@ -223,6 +222,8 @@ class CloudReference:
         self.points = np.asarray(points, float).reshape(-1, 2)
         if not len(self.points):
             raise ValueError("the log has no laser returns to score against")
+        from scipy.spatial import cKDTree  # deferred: keeps `polyslam` start-up fast
+
         self.tree = cKDTree(self.points)
 
     @classmethod

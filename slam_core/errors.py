@@ -5,6 +5,7 @@
      │    ├── ConfigError              slam configuration (slam_core.config)
      │    └── WorldError               simulated world (mock_hw.world)
      ├── WireFormatError (ValueError)  a team message is malformed (slam_core.team.wire)
+     ├── SnapshotError                 a filter snapshot is corrupt or foreign (slam_core.snapshot)
      ├── MapFullError (RuntimeError)   the landmark store holds L_max landmarks already
      └── FilterDivergedError (RuntimeError)
 """

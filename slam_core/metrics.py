@@ -5,8 +5,6 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-from scipy import stats
-from scipy.spatial import cKDTree
 
 from slam_core.geometry import wrap_angle
 from slam_core.polynomial import sample_arclength
@@ -23,6 +21,8 @@ def pose_nees(true_pose: np.ndarray, est_pose: np.ndarray, cov: np.ndarray) -> f
 
 def nees_band(dof: int, samples: int, confidence: float = 0.95) -> tuple[float, float]:
     """Two-sided chi^2 band for the mean of ``samples`` independent NEES values."""
+    from scipy import stats  # deferred: scipy.stats costs ~0.25 s of start-up
+
     lo, hi = stats.chi2.ppf([(1 - confidence) / 2, (1 + confidence) / 2], dof * samples)
     return float(lo / samples), float(hi / samples)
 
@@ -51,6 +51,8 @@ def coverage(map_pts: np.ndarray, boundary_pts: np.ndarray, within_m: float = 0.
         return float("nan")
     if not len(map_pts):
         return 0.0
+    from scipy.spatial import cKDTree
+
     d, _ = cKDTree(map_pts).query(boundary_pts, distance_upper_bound=within_m)
     return float(np.mean(np.isfinite(d)))
 

@@ -5,6 +5,8 @@ function below):
 
 * ``--log FILE``: a daemon step log (firmware_bridge.daemon.steplog); reproduces the
   daemon's estimates bit for bit and checks them against every snapshot record.
+* ``--carmen FILE``: a CARMEN laser log with corrected poses (firmware_bridge.carmen_replay):
+  odometry made from the ground truth plus seeded noise, scored against the ground truth.
 """
 
 from __future__ import annotations
@@ -18,13 +20,19 @@ from pathlib import Path
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "replay", help="re-run the filter over recorded data (a daemon step log)",
+        "replay", help="re-run the filter over recorded data (daemon step log, CARMEN log)",
         description="Re-run the polynomial EKF SLAM offline over recorded sensor data.  "
                     "--log: a step log written by `polyslam run` (<state dir>/steps.log); "
                     "the replay is deterministic and is checked against the digest of every "
-                    "snapshot the daemon wrote (exit status 1 on a mismatch).")
+                    "snapshot the daemon wrote (exit status 1 on a mismatch).  --carmen: a "
+                    "real laser log (CARMEN format) whose corrected poses are the ground "
+                    "truth; the filter sees only noisy odometry made from them and the "
+                    "chosen beams, and is scored for ATE, map error and NEES.")
     mode = p.add_mutually_exclusive_group(required=True)
     mode.add_argument("--log", metavar="FILE", type=Path, help="daemon step log")
+    from firmware_bridge.carmen_replay import add_carmen_arguments
+
+    add_carmen_arguments(p.add_argument_group("CARMEN laser logs (--carmen)"), mode)
     p.add_argument("--json", metavar="FILE", type=Path,
                    help="write the result (final pose, map export, trajectory) as JSON")
     p.set_defaults(handler=run)
@@ -33,6 +41,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     if args.log is not None:
         return _replay_steplog(args)
+    if getattr(args, "carmen", None) is not None:
+        from firmware_bridge.carmen_replay import run_carmen
+
+        return run_carmen(args)
     raise AssertionError("argparse requires one mode")  # pragma: no cover
 
 

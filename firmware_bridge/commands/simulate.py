@@ -6,14 +6,14 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-from tqdm import tqdm
 
-from firmware_bridge.simulation import RobotRun, run_many
-from mock_hw.world import World, load_world
-from slam_core import metrics
-from slam_core.config import SlamConfig, load_config
+if TYPE_CHECKING:  # the heavy imports wait for `simulate` to run (fast `polyslam` start)
+    from firmware_bridge.simulation import RobotRun
+    from mock_hw.world import World
+    from slam_core.config import SlamConfig
 
 #: Table 1 of the seed paper (100 Monte Carlo runs; mu_j was lost in the text).
 PAPER_TABLE1 = {"r1": {"map_error_m": 0.17, "step_s": 0.61},
@@ -53,6 +53,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from firmware_bridge.simulation import run_many
+    from mock_hw.world import load_world
+    from slam_core.config import SlamConfig, load_config
+
     if args.runs < 1:
         print("polyslam: error: --runs must be >= 1", file=sys.stderr)
         return 2
@@ -91,6 +97,8 @@ def finish(args: argparse.Namespace, world: World, summary: dict,
 
 def run_team_mode(args: argparse.Namespace, world: World, config: SlamConfig,
                   seeds: range) -> int:
+    from tqdm import tqdm
+
     from firmware_bridge.team_simulation import run_team_jobs
 
     robot_ids = args.robot or [r.robot_id for r in world.robots]
@@ -143,6 +151,8 @@ def run_team_mode(args: argparse.Namespace, world: World, config: SlamConfig,
 
 def summarize(runs: dict[str, list[RobotRun]], n_runs: int, seed: int) -> dict:
     """Figures averaged over runs, per robot (keys as in the issue's JSON shape)."""
+    from slam_core import metrics
+
     robots = {}
     for rid, rs in runs.items():
         per = [r.summary() for r in rs]
@@ -167,6 +177,8 @@ def summarize(runs: dict[str, list[RobotRun]], n_runs: int, seed: int) -> dict:
 
 def _anees_in_band(nees: np.ndarray) -> float:
     """Fraction of steps k >= 1 whose average NEES over runs is in the 95 % band."""
+    from slam_core import metrics
+
     lo, hi = metrics.nees_band(3, nees.shape[0])
     anees = nees[:, 1:].mean(axis=0)
     return float(np.mean((anees >= lo) & (anees <= hi)))
