@@ -39,7 +39,6 @@ import json
 import math
 import sys
 import time
-import tomllib
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -49,8 +48,8 @@ from tqdm import tqdm
 from mock_hw.carmen import CarmenLog, LaserScan, read_carmen
 from mock_hw.detector import DetectorModel
 from slam_core import metrics
-from slam_core.config import SlamConfig, config_from_mapping
-from slam_core.errors import ConfigError, InputFileError
+from slam_core.config import SlamConfig, config_from_mapping, read_slam_table
+from slam_core.errors import InputFileError
 from slam_core.geometry import compose, inverse, transform_points, wrap_angle
 from slam_core.slam import PolySlam
 from slam_core.team import wire
@@ -825,18 +824,7 @@ def settings_from_args(args: argparse.Namespace) -> ReplaySettings:
 
 
 def _read_overrides(path: Path | None) -> dict | None:
-    if path is None:
-        return None
-    try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as err:
-        raise ConfigError(f"{path}: cannot read: {err.strerror or err}") from err
-    except tomllib.TOMLDecodeError as err:
-        raise ConfigError(f"{path}: not valid TOML: {err}") from err
-    table = doc.get("slam", {})
-    if not isinstance(table, dict):
-        raise ConfigError(f"{path}: slam: expected a table")
-    return table
+    return None if path is None else read_slam_table(path)
 
 
 def run_carmen(args: argparse.Namespace) -> int:

@@ -205,8 +205,8 @@ def config_from_mapping(table: dict[str, Any], source: str = "<config>",
     return cfg
 
 
-def load_config(path: str | Path) -> SlamConfig:
-    """Read the ``[slam]`` table of a TOML file (a missing table means all defaults)."""
+def read_slam_table(path: str | Path) -> dict[str, Any]:
+    """The raw ``[slam]`` table of a TOML file ({} when absent); ConfigError otherwise."""
     path = Path(path)
     try:
         doc = tomllib.loads(path.read_text(encoding="utf-8"))
@@ -217,7 +217,12 @@ def load_config(path: str | Path) -> SlamConfig:
     table = doc.get("slam", {})
     if not isinstance(table, dict):
         raise ConfigError(f"{path}: slam: expected a table")
-    return config_from_mapping(table, source=str(path))
+    return table
 
 
-__all__ = ["SlamConfig", "config_from_mapping", "load_config", "validate"]
+def load_config(path: str | Path) -> SlamConfig:
+    """Read the ``[slam]`` table of a TOML file (a missing table means all defaults)."""
+    return config_from_mapping(read_slam_table(path), source=str(path))
+
+
+__all__ = ["SlamConfig", "config_from_mapping", "load_config", "read_slam_table", "validate"]
