@@ -18,13 +18,16 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "ExtendedKalmanFilter doing the same predict and update, and tracemalloc "
                     "over 10 000 steps.  --serial: command round trips to the emulated "
                     "Khepera III over a pseudo-terminal.  --stack: the onboard loop against "
-                    "the emulated robot.",
+                    "the emulated robot.  --team: team-traffic latency over Zenoh on loopback.",
     )
     p.add_argument("--core", action="store_true", help="filter-step benchmark (default)")
     p.add_argument("--serial", action="store_true",
                    help="serial-link benchmark: round trips to `polyslam mock-serial` over a pty")
     p.add_argument("--stack", action="store_true",
                    help="full-stack benchmark: daemon loop against the emulated robot")
+    p.add_argument("--team", action="store_true",
+                   help="team-link benchmark: Hello and MapDelta round trips between two "
+                        "Zenoh peers on loopback")
     p.add_argument("--steps", type=int, default=2000, help="timed steps per size (core)")
     p.add_argument("--memory-steps", type=int, default=10_000,
                    help="steps under tracemalloc (core)")
@@ -36,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     result: dict = {"machine": {"platform": platform.platform(),
                                 "processor": platform.processor() or platform.machine(),
                                 "python": platform.python_version()}}
-    if args.core or not (args.serial or args.stack):
+    if args.core or not (args.serial or args.stack or args.team):
         from firmware_bridge.core_bench import format_core_bench, run_core_bench
 
         core = run_core_bench(steps=args.steps, memory_steps=args.memory_steps,
@@ -50,16 +53,17 @@ def run(args: argparse.Namespace) -> int:
         result["serial"] = serial
         print(format_serial_bench(serial))
     if args.stack:
-        try:
-            from firmware_bridge.stack_bench import format_stack_bench, run_stack_bench
-        except ModuleNotFoundError:
-            print("polyslam: error: bench --stack needs the onboard daemon (not installed in "
-                  "this build)", file=sys.stderr)
-            return 2
+        from firmware_bridge.stack_bench import format_stack_bench, run_stack_bench
 
         stack = run_stack_bench()
         result["stack"] = stack
         print(format_stack_bench(stack))
+    if args.team:
+        from firmware_bridge.teamlink.bench import format_team_link_bench, run_team_link_bench
+
+        team = run_team_link_bench()
+        result["team"] = team
+        print(format_team_link_bench(team))
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=2) + "\n")

@@ -19,13 +19,16 @@ import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from drivers.units import FirmwareVersion
 from mock_hw.world import WorldError, load_world, resolve_world
 from slam_core import khepera3
 from slam_core.config import SlamConfig, config_from_mapping
 from slam_core.errors import ConfigError, InputFileError
+
+if TYPE_CHECKING:  # the team link (and zenoh) load only for robots that have a [team] table
+    from firmware_bridge.teamlink.config import TeamLinkConfig
 
 PLANS = ("schedule", "explore", "idle")
 AT_END = ("exit", "stop")
@@ -140,6 +143,8 @@ class DaemonConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     state: StateConfig = field(default_factory=StateConfig)
     slam: SlamConfig = field(default_factory=SlamConfig)
+    team: TeamLinkConfig | None = None
+    """The [team] table: Zenoh team link (docs/team-link.md); None = this robot works alone."""
     source: str = "<memory>"
 
 
@@ -248,7 +253,8 @@ def config_from_document(doc: dict[str, Any], source: str = "<config>",
     """Validate a parsed TOML document (see :func:`load_daemon_config`)."""
     environ = {} if environ is None else environ
     top = _Reader(source, doc, "")
-    top.check_keys({"robot_id", "serial", "loop", "sensors", "motion", "safety", "state", "slam"})
+    top.check_keys({"robot_id", "serial", "loop", "sensors", "motion", "safety", "state", "slam",
+                    "team"})
     robot_id = top.string("robot_id")
     if not all(c.isalnum() or c in "-_." for c in robot_id):
         raise top.fail("robot_id", f"use letters, digits, '-', '_' or '.', got {robot_id!r}")
@@ -324,9 +330,17 @@ def config_from_document(doc: dict[str, Any], source: str = "<config>",
     except ConfigError as err:
         raise DaemonConfigError(str(err)) from None
 
+    team_cfg = None
+    if "team" in doc:
+        from firmware_bridge.teamlink.config import config_from_mapping as team_from_mapping
+
+        if not isinstance(doc["team"], dict):
+            raise DaemonConfigError(f"{source}: team: expected a table [team]")
+        team_cfg = team_from_mapping(doc["team"], source, base_dir, robot_id=robot_id)
+
     return DaemonConfig(robot_id=robot_id, serial=serial_cfg, loop=loop_cfg, sensors=sensors_cfg,
                         motion=motion_cfg, safety=safety_cfg, state=state_cfg, slam=slam_cfg,
-                        source=source)
+                        team=team_cfg, source=source)
 
 
 def _motion(m: _Reader, base_dir: Path, robot_id: str) -> MotionConfig:

@@ -158,6 +158,11 @@ class Daemon:
         self.guard = ProximityGuard(cfg.safety, cfg.sensors.ir_poses, cfg.slam.wheelbase_m)
         self.slam = PolySlam(cfg.slam)
         self.odometry: Odometry | None = None
+        self.team = None
+        if cfg.team is not None:  # a bad key file is refused here, before anything moves
+            from firmware_bridge.teamlink.daemon_hook import TeamHook
+
+            self.team = TeamHook.from_config(cfg.team)
         self.counters = DaemonCounters()
         self.state = "starting"
         self.session = 1
@@ -209,6 +214,8 @@ class Daemon:
         cfg = self.cfg
         self.store.open()
         self._opened = True
+        if self.team is not None:
+            self.team.open()
         meta: dict[str, Any] = {}
         loaded = self.store.load()
         if loaded is not None:
@@ -405,6 +412,9 @@ class Daemon:
         for key, value in (("io", io_s), ("predict", rep.predict_s), ("update", rep.update_s),
                            ("extraction", rep.extraction_s)):
             self._timing[key].add(value)
+        if self.team is not None:  # rendezvous traffic, never blocking (poll with timeout 0)
+            for record in self.team.service(self.slam).records:
+                self._record(record)
         if slam.step_count % cfg.state.snapshot_every == 0:
             self._snapshot()
         self._check_limits()
@@ -505,6 +515,7 @@ class Daemon:
                          "written_unix": self._last_snapshot_unix,
                          "failures": totals.get("snapshot_failures", 0)},
             "counters": totals,
+            "team": self.team.status() if self.team is not None else None,
         }
 
     def _write_status(self) -> None:
@@ -544,6 +555,8 @@ class Daemon:
 
     def _close_files(self) -> None:
         self.link.close()
+        if self.team is not None:
+            self.team.close()
         if self.steplog is not None:
             try:
                 self.steplog.close()

@@ -133,6 +133,18 @@ def format_status(status: dict[str, Any], now_unix: float | None = None) -> str:
     if cmd:
         lines.append(f"  wheels   {cmd.get('left_mps', 0):+.3f} / {cmd.get('right_mps', 0):+.3f} "
                      f"m/s ({cmd.get('source')})")
+    team = status.get("team")
+    if team:
+        c = team.get("counters") or {}
+        dropped = sum(v for k, v in c.items() if k.startswith("dropped_"))
+        lines.append(f"  team     {team.get('team')}: peers alive "
+                     f"{', '.join(team.get('alive') or []) or 'none'}; {team.get('merges', 0)} "
+                     f"maps merged; sent {c.get('sent', 0)} messages / {c.get('bytes_sent', 0)} B, "
+                     f"received {c.get('received', 0)} / {c.get('bytes_received', 0)} B, "
+                     f"{dropped} dropped")
+        for peer, p in (team.get("peers") or {}).items():
+            r = p.get("rendezvous") or {}
+            lines.append(f"           {peer}: " + ", ".join(f"{k} {v}" for k, v in r.items()))
     snap = status.get("snapshot") or {}
     if snap.get("step") is not None:
         lines.append(f"  snapshot step {snap['step']}, {now - snap.get('written_unix', now):.1f} s "

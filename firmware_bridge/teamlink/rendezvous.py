@@ -1,0 +1,406 @@
+"""Rendezvous sessions between this robot and its teammates: a state machine, no I/O.
+
+The exchange is the one of :mod:`firmware_bridge.team_simulation`, spread over time and
+messages.  Per peer P, one session at a time::
+
+    our detection of P (new contact)         Hello from P, and a fresh detection of P
+              │ send Hello(P)                            │ send Hello(P)
+              ▼                                          ▼
+    ┌────────────────────── session open: own Hello sent ─────────────────────────┐
+    │  P's Hello arrives     -> send MapDelta (new/changed since the last Ack of P),│
+    │                           taken before our map changes                      │
+    │  P's MapDelta answering our Hello -> integrate it into a deep copy of the    │
+    │                           filter; on success swap the copy in, send Ack      │
+    │  P's Ack of our MapDelta -> ledger updated (those polynomials count as sent) │
+    └── both done: "completed"      timeout / P's liveliness token gone: aborted ──┘
+
+Atomicity: a received MapDelta is the unit.  It is integrated in one call, into a copy,
+and the copy replaces the filter's state only when the whole delta went in; until then
+the map is exactly what it was.  A peer that vanishes or stalls before its MapDelta is
+complete therefore leaves the map untouched, and an exception inside the integration
+(a bug, a numerical failure) does too.  Our own delta counts as delivered only on P's Ack;
+otherwise it is sent again at the next rendezvous.
+
+The caller feeds events and sends what comes back (:class:`Outgoing`); time is passed in
+(``now_s``, monotonic seconds), so tests need no sleeps.  Integration uses the pose and
+covariance stored when our Hello was made (as in team_simulation, where both are the same
+step); the correlation with our *current* pose is approximated by that of the Hello's.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import hashlib
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_bridge.teamlink.config import Topic
+from firmware_bridge.teamlink.detection import PeerDetection
+from slam_core.slam import PolySlam
+from slam_core.team import wire
+from slam_core.team.exchange import (
+    IntegrationReport,
+    PeerLedger,
+    integrate_map_delta,
+    map_delta_entries,
+    mark_sent,
+)
+from slam_core.team.transform import frame_transform
+
+log = logging.getLogger(__name__)
+
+COMPLETED = "completed"
+TIMEOUT = "timeout"
+PEER_LOST = "peer-lost"
+INTEGRATION_FAILED = "integration-failed"
+SUPERSEDED = "superseded"
+
+
+@dataclass(frozen=True)
+class RendezvousConfig:
+    """Timing and integration options (seconds on the caller's monotonic clock)."""
+
+    timeout_s: float = 5.0
+    """A session not completed this long after our Hello is aborted."""
+    contact_gap_s: float = 2.0
+    """Detections of a peer further apart than this belong to separate contacts; one
+    completed exchange per contact (team_simulation: one per run of mutual detection)."""
+    retry_after_s: float = 3.0
+    """After an aborted session, still in contact, try again after this long."""
+    detection_max_age_s: float = 1.0
+    """A peer's Hello is answered only with a detection of it at most this old."""
+    hello_max_age_s: float = 2.0
+    """A peer's Hello waiting for our own detection of it expires after this long."""
+    max_sag_m: float = 0.005
+    align: bool = True
+    trim_covered: bool = True
+    """Passed to :func:`slam_core.team.exchange.integrate_map_delta`."""
+
+
+@dataclass(frozen=True)
+class Outgoing:
+    """A message the caller must send: ``link.send(topic, message, to=to)``."""
+
+    topic: Topic
+    to: str
+    message: wire.Hello | wire.MapDelta | wire.Ack
+
+
+@dataclass
+class PeerStats:
+    """Team-wire traffic and sessions with one peer (frame bytes, without the envelope)."""
+
+    messages_sent: int = 0
+    wire_bytes_sent: int = 0
+    messages_received: int = 0
+    wire_bytes_received: int = 0
+    entries_sent: int = 0
+    """Polynomials in our MapDeltas that the peer acknowledged."""
+    entries_received: int = 0
+    """Polynomials in the peer's MapDeltas that we integrated."""
+    completed: int = 0
+    aborted: int = 0
+    stale: int = 0
+    """MapDeltas and Acks that belonged to no open session (late, duplicated)."""
+
+
+@dataclass(frozen=True)
+class SessionEnd:
+    """How one session ended."""
+
+    peer: str
+    outcome: str
+    """``completed``, ``timeout``, ``peer-lost``, ``integration-failed`` or ``superseded``."""
+    started_s: float
+    ended_s: float
+    delta_applied: bool
+    """The peer's MapDelta is in our map (whole)."""
+    delta_acked: bool
+    """The peer acknowledged ours."""
+    report: IntegrationReport | None
+    copy_s: float
+    """Time to deep-copy the filter before integrating (s)."""
+    integrate_s: float
+    """Time to integrate the delta into the copy (s)."""
+
+
+@dataclass
+class _Session:
+    peer: str
+    started_s: float
+    own_hello: wire.Hello
+    """As the peer decodes it (float32 fields rounded), like team_simulation's ``hello_dst``."""
+    own_pose: np.ndarray
+    own_cov: np.ndarray
+    detection: PeerDetection
+    peer_hello: wire.Hello | None = None
+    sent_delta: wire.MapDelta | None = None
+    pending_delta: wire.MapDelta | None = None
+    acked: bool = False
+    applied: bool = False
+    report: IntegrationReport | None = None
+    copy_s: float = 0.0
+    integrate_s: float = 0.0
+
+
+def adopt(slam: PolySlam, trial: PolySlam) -> None:
+    """Make ``slam`` the filter ``trial`` is, in place (attribute swap, O(1)).
+
+    References to ``slam`` stay valid; references taken earlier to its parts
+    (``slam.ekf``, ``slam.landmarks``) point to the old state afterwards.
+    """
+    vars(slam).update(vars(trial))
+
+
+def slam_digest(slam: PolySlam) -> str:
+    """SHA-256 over every array and scalar of the filter's state (equal digest = same map)."""
+    h = hashlib.sha256()
+
+    def feed(name: str, value: object) -> None:
+        if isinstance(value, np.ndarray):
+            h.update(f"{name}:{value.dtype}:{value.shape}:".encode())
+            h.update(np.ascontiguousarray(value).tobytes())
+        elif hasattr(value, "__dict__") and not dataclasses.is_dataclass(value):
+            for key in sorted(vars(value)):
+                feed(f"{name}.{key}", vars(value)[key])
+        else:
+            h.update(f"{name}={value!r};".encode())
+
+    feed("slam", slam)
+    return h.hexdigest()
+
+
+class Rendezvous:
+    """All of one robot's rendezvous sessions (see the module docstring).
+
+    Every ``on_*`` method returns the messages to send, in order.  Not thread-safe: call it
+    from the thread that owns the filter (the control loop).
+    """
+
+    def __init__(self, robot_id: str, config: RendezvousConfig | None = None) -> None:
+        self.robot_id = robot_id
+        self.config = config or RendezvousConfig()
+        self.sessions: dict[str, _Session] = {}
+        self.ledgers: dict[str, PeerLedger] = {}
+        self.stats: dict[str, PeerStats] = {}
+        self._seq = 0
+        self._last_seen: dict[str, float] = {}
+        self._detection: dict[str, tuple[PeerDetection, float]] = {}
+        self._pending_hello: dict[str, tuple[wire.Hello, float]] = {}
+        self._last_end: dict[str, float] = {}
+        self._contact_done: set[str] = set()
+        self._absent: set[str] = set()
+        self._ended: list[SessionEnd] = []
+
+    # ------------------------------------------------------------------ events
+    def on_detection(self, slam: PolySlam, det: PeerDetection, now_s: float) -> list[Outgoing]:
+        """Our detector sees ``det.peer``."""
+        cfg, peer = self.config, det.peer
+        if det.robot != self.robot_id:
+            return []
+        previous = self._last_seen.get(peer)
+        new_contact = previous is None or now_s - previous > cfg.contact_gap_s
+        if new_contact:
+            self._contact_done.discard(peer)
+        self._last_seen[peer] = now_s
+        self._detection[peer] = (det, now_s)
+        if peer in self.sessions or peer in self._absent:
+            return []
+        pending = self._pending_hello.pop(peer, None)
+        if pending is not None and now_s - pending[1] <= cfg.hello_max_age_s:
+            return self._open(slam, det, now_s, pending[0])
+        ended = self._last_end.get(peer)
+        if peer in self._contact_done or (ended is not None and not new_contact
+                                          and now_s - ended < cfg.retry_after_s):
+            return []
+        return self._open(slam, det, now_s, None)
+
+    def on_message(self, slam: PolySlam, msg: wire.Message, now_s: float,
+                   size: int | None = None) -> list[Outgoing]:
+        """A verified team message from a peer (``size``: its wire frame bytes)."""
+        peer = msg.sender_id
+        stats = self._stats(peer)
+        stats.messages_received += 1
+        stats.wire_bytes_received += size if size is not None else len(wire.encode(msg))
+        if isinstance(msg, wire.Hello):
+            return self._on_hello(slam, msg, now_s)
+        if isinstance(msg, wire.MapDelta):
+            return self._on_delta(slam, msg, now_s)
+        return self._on_ack(msg, now_s)
+
+    def on_presence(self, peer: str, alive: bool, now_s: float) -> None:
+        """A peer's liveliness token appeared or went away."""
+        if alive:
+            self._absent.discard(peer)
+            return
+        self._absent.add(peer)
+        self._pending_hello.pop(peer, None)
+        session = self.sessions.get(peer)
+        if session is not None:
+            self._end(session, PEER_LOST, now_s)
+
+    def tick(self, now_s: float) -> None:
+        """Abort sessions past their timeout; forget expired Hellos."""
+        for session in list(self.sessions.values()):
+            if now_s - session.started_s > self.config.timeout_s:
+                self._end(session, TIMEOUT, now_s)
+        for peer, (_, at) in list(self._pending_hello.items()):
+            if now_s - at > self.config.hello_max_age_s:
+                del self._pending_hello[peer]
+
+    def take_ended(self) -> list[SessionEnd]:
+        """Sessions ended since the last call."""
+        ended, self._ended = self._ended, []
+        return ended
+
+    # ------------------------------------------------------------------ the protocol
+    def _open(self, slam: PolySlam, det: PeerDetection, now_s: float,
+              peer_hello: wire.Hello | None) -> list[Outgoing]:
+        """Start a session with ``det.peer``: our Hello, and our delta if P's Hello is in."""
+        pose = slam.ekf.pose.copy()
+        cov = slam.ekf.pose_cov.copy()
+        self._seq = self._seq % 0xFFFF_FFFF + 1
+        try:
+            hello = wire.Hello(
+                sender_id=self.robot_id, peer_id=det.peer, seq=self._seq,
+                step=slam.step_count % (1 << 32), time_s=det.time_s,
+                pose=tuple(float(v) for v in pose),
+                pose_cov=wire.cov_to_upper(0.5 * (cov + cov.T)), range_m=det.range_m,
+                bearing_rad=det.bearing_rad, range_std_m=det.range_std_m,
+                bearing_std_rad=det.bearing_std_rad, wants_map=True)
+        except ValueError as err:
+            log.warning("%s: cannot make a Hello for %s: %s", self.robot_id, det.peer, err)
+            return []
+        session = _Session(peer=det.peer, started_s=now_s,
+                           own_hello=wire.decode(wire.encode(hello)), own_pose=pose,
+                           own_cov=cov, detection=det)
+        self.sessions[det.peer] = session
+        out = [self._emit(Outgoing(Topic.HELLO, det.peer, hello))]
+        if peer_hello is not None:
+            out += self._on_peer_hello(slam, session, peer_hello, now_s)
+        return out
+
+    def _on_hello(self, slam: PolySlam, hello: wire.Hello, now_s: float) -> list[Outgoing]:
+        peer = hello.sender_id
+        if hello.peer_id != self.robot_id:
+            return []
+        session = self.sessions.get(peer)
+        if session is not None:
+            if session.peer_hello is None:
+                return self._on_peer_hello(slam, session, hello, now_s)
+            if session.peer_hello.seq == hello.seq:
+                return []  # duplicate
+            self._end(session, SUPERSEDED, now_s)  # the peer started over
+        fresh = self._detection.get(peer)
+        if fresh is None or now_s - fresh[1] > self.config.detection_max_age_s:
+            self._pending_hello[peer] = (hello, now_s)  # answered when we see the peer
+            return []
+        return self._open(slam, fresh[0], now_s, hello)
+
+    def _on_peer_hello(self, slam: PolySlam, session: _Session, hello: wire.Hello,
+                       now_s: float) -> list[Outgoing]:
+        session.peer_hello = hello
+        ledger = self.ledgers.setdefault(session.peer, PeerLedger())
+        entries, removed = map_delta_entries(slam, ledger)  # before our map changes
+        self._seq = self._seq % 0xFFFF_FFFF + 1
+        delta = wire.MapDelta(sender_id=self.robot_id, seq=self._seq,
+                              rendezvous_id=hello.seq, entries=entries, removed=removed)
+        session.sent_delta = delta
+        out = [self._emit(Outgoing(Topic.DELTA, session.peer, delta))]
+        if session.pending_delta is not None:
+            out += self._apply(slam, session, session.pending_delta, now_s)
+        return out
+
+    def _on_delta(self, slam: PolySlam, delta: wire.MapDelta, now_s: float) -> list[Outgoing]:
+        session = self.sessions.get(delta.sender_id)
+        if session is None or delta.rendezvous_id != session.own_hello.seq or session.applied:
+            self._stats(delta.sender_id).stale += 1
+            return []
+        if session.peer_hello is None:  # overtook the peer's Hello: wait for it
+            session.pending_delta = delta
+            return []
+        return self._apply(slam, session, delta, now_s)
+
+    def _apply(self, slam: PolySlam, session: _Session, delta: wire.MapDelta,
+               now_s: float) -> list[Outgoing]:
+        """Integrate ``delta`` all or nothing; Ack it on success."""
+        cfg, mine, theirs = self.config, session.own_hello, session.peer_hello
+        assert theirs is not None
+        session.pending_delta = None
+        det = session.detection
+        # Covariance of (d, alpha_jl, alpha_lj): our range and bearing, the peer's bearing
+        detection_cov = np.diag([det.range_std_m**2, det.bearing_std_rad**2,
+                                 theirs.bearing_std_rad**2])
+        t0 = time.perf_counter()
+        trial = copy.deepcopy(slam)
+        t1 = time.perf_counter()
+        try:
+            transform = frame_transform(
+                session.own_pose, np.array(theirs.pose), mine.range_m, mine.bearing_rad,
+                theirs.bearing_rad, session.own_cov, theirs.pose_cov_matrix(), detection_cov)
+            report = integrate_map_delta(trial, delta, transform, theirs.pose_cov_matrix(),
+                                         detection_cov, max_sag_m=cfg.max_sag_m,
+                                         align=cfg.align, trim_covered=cfg.trim_covered)
+        except Exception as err:  # the map stays as it was: trial is thrown away
+            log.warning("%s: integrating the MapDelta of %s failed, map unchanged: %r",
+                        self.robot_id, session.peer, err)
+            self._end(session, INTEGRATION_FAILED, now_s)
+            return []
+        t2 = time.perf_counter()
+        adopt(slam, trial)
+        session.applied, session.report = True, report
+        session.copy_s, session.integrate_s = t1 - t0, t2 - t1
+        self._stats(session.peer).entries_received += len(delta.entries)
+        ack = wire.Ack(sender_id=self.robot_id, acked_seq=delta.seq,
+                       applied=min(report.received, wire.MAX_APPLIED))
+        out = [self._emit(Outgoing(Topic.ACK, session.peer, ack))]
+        self._maybe_done(session, now_s)
+        return out
+
+    def _on_ack(self, ack: wire.Ack, now_s: float) -> list[Outgoing]:
+        session = self.sessions.get(ack.sender_id)
+        sent = session.sent_delta if session is not None else None
+        if session is None or sent is None or ack.acked_seq != sent.seq or session.acked:
+            self._stats(ack.sender_id).stale += 1
+            return []
+        mark_sent(self.ledgers[session.peer], sent.entries, sent.removed)
+        session.acked = True
+        self._stats(session.peer).entries_sent += len(sent.entries)
+        self._maybe_done(session, now_s)
+        return []
+
+    # ------------------------------------------------------------------ bookkeeping
+    def _maybe_done(self, session: _Session, now_s: float) -> None:
+        if session.applied and session.acked:
+            self._contact_done.add(session.peer)
+            self._end(session, COMPLETED, now_s)
+
+    def _end(self, session: _Session, outcome: str, now_s: float) -> None:
+        del self.sessions[session.peer]
+        self._last_end[session.peer] = now_s
+        stats = self._stats(session.peer)
+        if outcome == COMPLETED:
+            stats.completed += 1
+        else:
+            stats.aborted += 1
+            log.info("%s: rendezvous with %s %s after %.2f s (their delta %s)", self.robot_id,
+                     session.peer, outcome, now_s - session.started_s,
+                     "applied" if session.applied else "not applied, map unchanged")
+        self._ended.append(SessionEnd(
+            peer=session.peer, outcome=outcome, started_s=session.started_s, ended_s=now_s,
+            delta_applied=session.applied, delta_acked=session.acked, report=session.report,
+            copy_s=session.copy_s, integrate_s=session.integrate_s))
+
+    def _stats(self, peer: str) -> PeerStats:
+        return self.stats.setdefault(peer, PeerStats())
+
+    def _emit(self, out: Outgoing) -> Outgoing:
+        stats = self._stats(out.to)
+        stats.messages_sent += 1
+        stats.wire_bytes_sent += len(wire.encode(out.message))
+        return out
+

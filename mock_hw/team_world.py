@@ -1,0 +1,87 @@
+"""Several emulated Khepera IIIs in one world, on one clock, and what their cameras see.
+
+:class:`~mock_hw.emulator.Khepera3Emulator` integrates its robot lazily, when a request
+arrives.  To look at all robots at one instant (for robot-robot detections),
+:class:`MultiRobotWorld` gives every emulator the same world and the same clock and brings
+each robot's true pose up to "now" before reading it (:meth:`SharedClockEmulator.advance_to`,
+under the emulator's own lock, so it is safe beside the pseudo-terminal threads).
+
+Robots do not collide with each other or occlude each other's sensors (as in
+:mod:`mock_hw.detector`, which produces the detections); each emulator's noise is seeded
+from ``(seed, robot index)``.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from mock_hw.clock import Clock, SystemClock
+from mock_hw.detector import Detection, DetectorModel, detect
+from mock_hw.emulator import EmulatorSettings, Khepera3Emulator
+from mock_hw.world import World
+
+
+class SharedClockEmulator(Khepera3Emulator):
+    """An emulator whose robot can be brought to the current time from outside."""
+
+    def advance_to(self, clock_s: float) -> None:
+        """Integrate the robot's motion up to clock time ``clock_s`` (no-op if earlier)."""
+        with self._lock:
+            self._advance_world(clock_s)
+
+    def true_pose(self) -> np.ndarray:
+        """True pose ``[x_m, y_m, theta_rad]`` in the world frame (a copy)."""
+        with self._lock:
+            return self.robot.pose.copy()
+
+
+class MultiRobotWorld:
+    """One emulator per robot of ``world``, sharing ``clock``; detections between them.
+
+    Parameters
+    ----------
+    world
+        Must have at least one robot.
+    settings
+        Emulator settings (time scale, pacing, firmware) common to every robot.
+    seed
+        Seeds each robot's physics (``(seed, index)``) and the detection noise.
+    detector
+        Detection model; default: ``world.detection_range_m`` and the default noise.
+    """
+
+    def __init__(self, world: World, *, settings: EmulatorSettings | None = None,
+                 seed: int = 0, clock: Clock | None = None,
+                 detector: DetectorModel | None = None) -> None:
+        if not world.robots:
+            raise ValueError(f"{world.source}: the world has no robots")
+        self.world = world
+        self.clock: Clock = clock or SystemClock()
+        self.detector = detector or DetectorModel(range_m=world.detection_range_m)
+        self.emulators: dict[str, SharedClockEmulator] = {}
+        for index, spec in enumerate(world.robots):
+            robot_seed = int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
+            self.emulators[spec.robot_id] = SharedClockEmulator(
+                world, spec.robot_id, settings=settings, seed=robot_seed, clock=self.clock)
+        self._rng = np.random.default_rng([seed, len(world.robots), 7])
+
+    def poses(self) -> dict[str, np.ndarray]:
+        """Every robot's true pose at the current clock time."""
+        now = self.clock.monotonic()
+        out = {}
+        for rid, emulator in self.emulators.items():
+            emulator.advance_to(now)
+            out[rid] = emulator.true_pose()
+        return out
+
+    def detections(self) -> list[tuple[str, str, Detection]]:
+        """``(observer, seen, detection)`` for every ordered pair the geometry allows now."""
+        poses = self.poses()
+        out = []
+        for j, l in itertools.permutations(self.emulators, 2):
+            det = detect(self.world, self.detector, poses[j], poses[l], self._rng)
+            if det is not None:
+                out.append((j, l, det))
+        return out

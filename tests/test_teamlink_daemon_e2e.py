@@ -1,0 +1,143 @@
+"""End to end: three ``polyslam run`` daemons and ``polyslam mock-world``: four processes.
+
+mock-world emulates r1, r2, r3 (time x20, no byte pacing) and publishes their detections;
+each daemon (``polyslam run`` with a ``[team]`` table in its config, period 50 ms = one
+emulated second) maps for a while, drives, and r1 and r2 meet; r3 is in another room.
+Zenoh peers on loopback TCP, multicast scouting off, every wait bounded, every process
+killed at the end.  Results are read the way an operator would: the step log's rendezvous
+records and the status file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("zenoh")
+pytestmark = pytest.mark.skipif(not hasattr(os, "openpty"), reason="needs pseudo-terminals")
+
+from teamlink_fixtures import TEAM, free_port, write_key  # noqa: E402
+
+HERE = Path(__file__).parent
+SCALE = 20
+# r1 and r2 each turn once on the spot, drive 1.5 m towards each other (contact from about
+# step 61, 1.0 m apart at step 66), then turn again; r3 turns in a room of its own.
+WORLD = """
+name = "meet"
+period_s = 1.0
+detection_range_m = 1.5
+[[boundaries]]
+type = "polyline"
+points = [[0.0, 0.0], [6.0, 0.0], [6.0, 3.0], [0.0, 3.0]]
+closed = true
+[[boundaries]]
+type = "polyline"
+points = [[7.0, 0.0], [10.0, 0.0], [10.0, 3.0], [7.0, 3.0]]
+closed = true
+[[robots]]
+id = "r1"
+start_pose = [1.0, 1.5, 0.0]
+schedule = [[0.0, 10.0, 36], [0.05, 0.0, 30], [0.0, 10.0, 40]]
+[[robots]]
+id = "r2"
+start_pose = [5.0, 1.5, 180.0]
+schedule = [[0.0, 10.0, 36], [0.05, 0.0, 30], [0.0, 10.0, 40]]
+[[robots]]
+id = "r3"
+start_pose = [8.5, 1.5, 90.0]
+schedule = [[0.0, 10.0, 106]]
+"""
+
+
+def rendezvous_records(state_dir: Path) -> list[dict]:
+    from firmware_bridge.daemon.steplog import read_log
+
+    return [r for _, r in read_log(state_dir / "steps.log").records
+            if r.get("t") == "event" and r.get("event") == "rendezvous"]
+
+
+def lines_of(proc: subprocess.Popen) -> tuple[queue.Queue, threading.Thread]:
+    out: queue.Queue = queue.Queue()
+    reader = threading.Thread(target=lambda: [out.put(json.loads(x)) for x in proc.stdout],
+                              daemon=True)
+    reader.start()
+    return out, reader
+
+
+def test_three_daemons_and_mock_world_exchange_maps_where_robots_meet(tmp_path: Path):
+    world = tmp_path / "meet.toml"
+    world.write_text(WORLD)
+    key = write_key(tmp_path / "team.key")
+    ports = {name: free_port() for name in ("world", "r1", "r2", "r3")}
+    procs: list[subprocess.Popen] = []
+    try:
+        mock = subprocess.Popen(
+            [sys.executable, "-m", "firmware_bridge.cli", "mock-world", "--world", str(world),
+             "--team", TEAM, "--key", str(key), "--listen", f"tcp/127.0.0.1:{ports['world']}",
+             "--no-multicast-scouting", "--no-pace", "--time-scale", str(SCALE),
+             "--detect-period-ms", "50"],
+            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        procs.append(mock)
+        announced, _ = lines_of(mock)
+        devices = {}
+        while len(devices) < 3:
+            item = announced.get(timeout=20)
+            devices[item["robot"]] = item["device"]
+        daemons = {}
+        for rid, device in devices.items():
+            robot = tmp_path / f"{rid}.toml"
+            connect = [f"tcp/127.0.0.1:{p}" for n, p in ports.items() if n != rid]
+            robot.write_text(
+                f'robot_id = "{rid}"\n[serial]\nurl = "{device}"\ntimeout_s = 0.03\n'
+                f'[loop]\nperiod_s = {1.0 / SCALE}\nreconnect_interval_s = 0.05\n'
+                f'[motion]\nplan = "schedule"\nschedule_file = "meet.toml"\n'
+                f'[state]\ndir = "state-{rid}"\nsnapshot_every = 50\n'
+                f'[slam]\nmetres_per_count = 3.068e-5\n'
+                f'[team]\nteam = "{TEAM}"\nkey_file = "team.key"\n'
+                f'listen = ["tcp/127.0.0.1:{ports[rid]}"]\n'
+                f'connect = {json.dumps(connect)}\nmulticast_scouting = false\n')
+            with open(tmp_path / f"{rid}.err", "w") as err:
+                proc = subprocess.Popen(
+                    [sys.executable, "-m", "firmware_bridge.cli", "run", "--config", str(robot)],
+                    stdout=subprocess.DEVNULL, stderr=err, text=True)
+            procs.append(proc)
+            daemons[rid] = proc
+        for rid, proc in daemons.items():
+            assert proc.wait(timeout=60) == 0, (tmp_path / f"{rid}.err").read_text()[-2000:]
+    finally:
+        for proc in procs:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for proc in procs:
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+    assert mock.returncode == 0
+    status = {rid: json.loads((tmp_path / f"state-{rid}" / "status.json").read_text())
+              for rid in ("r1", "r2", "r3")}
+    for rid in ("r1", "r2"):
+        peer = "r2" if rid == "r1" else "r1"
+        ended = rendezvous_records(tmp_path / f"state-{rid}")
+        completed = [e for e in ended if e["outcome"] == "completed"]
+        assert completed and completed[0]["peer"] == peer, ended
+        assert completed[0]["applied"] and completed[0]["received"] > 0
+        assert completed[0]["created"] + completed[0]["merged"] > 0
+        assert status[rid]["stop_reason"] == "plan finished" and status[rid]["step"] >= 106
+        stats = status[rid]["team"]["peers"][peer]["rendezvous"]
+        assert stats["entries_sent"] > 0 and stats["entries_received"] > 0
+    assert not rendezvous_records(tmp_path / "state-r3")
+    for rid, st in status.items():
+        c = st["team"]["counters"]
+        assert c["dropped_bad_tag"] == c["dropped_malformed"] == c["dropped_replay"] == 0, rid
+        # r1, r2: detections and the exchange; r3 sees no one and hears nothing for it
+        assert (c["accepted"] > 0) == (rid != "r3"), (rid, c)

@@ -1,0 +1,128 @@
+"""``polyslam mock-world``: one emulated Khepera III per robot on its own pseudo-terminal,
+and authenticated detections over Zenoh (loopback TCP, multicast scouting off)."""
+
+from __future__ import annotations
+
+import json
+import math
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("zenoh")
+
+from teamlink_fixtures import OTHER_KEY, TEAM, config, free_port, write_key  # noqa: E402
+
+from drivers.khepera3 import Khepera3  # noqa: E402
+from firmware_bridge.cli import main  # noqa: E402
+from firmware_bridge.teamlink.config import Topic  # noqa: E402
+from firmware_bridge.teamlink.link import Received, TeamLink  # noqa: E402
+
+# r1 and r2 face each other 0.8 m apart; r3 is behind a wall, 1.4 m from r2
+WORLD = """
+name = "trio"
+period_s = 1.0
+detection_range_m = 1.5
+[[boundaries]]
+type = "polyline"
+points = [[0.0, 0.0], [4.0, 0.0], [4.0, 4.0], [0.0, 4.0]]
+closed = true
+[[boundaries]]
+type = "segment"
+start = [2.5, 0.0]
+end = [2.5, 3.0]
+[[robots]]
+id = "r1"
+start_pose = [1.0, 1.0, 0.0]
+schedule = [[0.0, 0.0, 10]]
+[[robots]]
+id = "r2"
+start_pose = [1.8, 1.0, 180.0]
+schedule = [[0.0, 0.0, 10]]
+[[robots]]
+id = "r3"
+start_pose = [3.2, 1.0, 90.0]
+schedule = [[0.0, 0.0, 10]]
+"""
+
+
+def test_mock_world_serves_every_robot_and_publishes_authenticated_detections(tmp_path: Path):
+    world = tmp_path / "trio.toml"
+    world.write_text(WORLD)
+    key = write_key(tmp_path / "team.key")
+    port = free_port()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "firmware_bridge.cli", "mock-world", "--world", str(world),
+         "--team", TEAM, "--key", str(key), "--listen", f"tcp/127.0.0.1:{port}",
+         "--no-multicast-scouting", "--no-pace", "--detect-period-ms", "50", "--seed", "3"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines: queue.Queue[str] = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(x) for x in proc.stdout], daemon=True).start()
+    observer = wrong = None
+    try:
+        devices = {}
+        deadline = time.monotonic() + 20
+        while len(devices) < 3:
+            line = lines.get(timeout=max(0.1, deadline - time.monotonic()))
+            item = json.loads(line)
+            devices[item["robot"]] = item["device"]
+        assert sorted(devices) == ["r1", "r2", "r3"]
+        assert len(set(devices.values())) == 3
+        robot = Khepera3(devices["r2"])  # a real serial client on the pseudo-terminal
+        try:
+            assert robot.firmware.version == 3
+            robot.read_encoders()
+        finally:
+            robot.close()
+
+        endpoint = (f"tcp/127.0.0.1:{port}",)
+        observer = TeamLink(config("obs", key_file=key, backend="zenoh", connect=endpoint,
+                                   detections="all")).open()
+        wrong = TeamLink(config("obs2", key_file=write_key(tmp_path / "w.key", OTHER_KEY),
+                                backend="zenoh", connect=endpoint, detections="all")).open()
+        seen: dict[tuple[str, str], list] = {}
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline and min((len(v) for v in seen.values()), default=0) < 5:
+            item = observer.poll(timeout_s=0.1)
+            if isinstance(item, Received) and item.topic is Topic.DETECTIONS:
+                det = item.message
+                assert item.sender == "world" and item.robot == det.robot
+                seen.setdefault((det.robot, det.peer), []).append(det)
+        # line of sight and range decide: r3 is behind the wall
+        assert set(seen) == {("r1", "r2"), ("r2", "r1")}
+        for dets in seen.values():
+            assert all(abs(d.range_m - 0.8) < 0.1 for d in dets)
+            assert all(abs(d.bearing_rad) < math.radians(5) for d in dets)
+            assert abs(time.time() - dets[-1].time_s) < 5.0
+        c = observer.counters()
+        assert c.accepted > 0 and c.dropped_bad_tag == c.dropped_malformed == 0
+        wait_until = time.monotonic() + 10
+        while time.monotonic() < wait_until and wrong.counters().received < 5:
+            time.sleep(0.05)
+        w = wrong.counters()
+        assert w.accepted == 0 and w.dropped_bad_tag > 0  # other key: nothing gets through
+    finally:
+        for link in (observer, wrong):
+            if link is not None:
+                link.close()
+        proc.send_signal(signal.SIGTERM)
+        try:
+            rc = proc.wait(timeout=10)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    assert rc == 0
+    assert "detections published" in proc.stderr.read()
+
+
+def test_mock_world_refuses_a_world_readable_key(tmp_path: Path, capsys):
+    key = write_key(tmp_path / "team.key", mode=0o644)
+    assert main(["mock-world", "--key", str(key), "--no-multicast-scouting"]) == 2
+    assert "world-readable" in capsys.readouterr().err
