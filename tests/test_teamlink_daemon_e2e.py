@@ -72,15 +72,14 @@ def lines_of(proc: subprocess.Popen) -> tuple[queue.Queue, threading.Thread]:
     return out, reader
 
 
-def test_three_daemons_and_mock_world_exchange_maps_where_robots_meet(tmp_path: Path):
-    world = tmp_path / "meet.toml"
-    world.write_text(WORLD)
+def run_team(tmp_path: Path, world_arg: str, schedule_file: str, timeout_s: float) -> None:
+    """mock-world on ``world_arg`` plus one ``polyslam run`` per robot, all to the end."""
     key = write_key(tmp_path / "team.key")
     ports = {name: free_port() for name in ("world", "r1", "r2", "r3")}
     procs: list[subprocess.Popen] = []
     try:
         mock = subprocess.Popen(
-            [sys.executable, "-m", "firmware_bridge.cli", "mock-world", "--world", str(world),
+            [sys.executable, "-m", "firmware_bridge.cli", "mock-world", "--world", world_arg,
              "--team", TEAM, "--key", str(key), "--listen", f"tcp/127.0.0.1:{ports['world']}",
              "--no-multicast-scouting", "--no-pace", "--time-scale", str(SCALE),
              "--detect-period-ms", "50"],
@@ -98,7 +97,7 @@ def test_three_daemons_and_mock_world_exchange_maps_where_robots_meet(tmp_path: 
             robot.write_text(
                 f'robot_id = "{rid}"\n[serial]\nurl = "{device}"\ntimeout_s = 0.03\n'
                 f'[loop]\nperiod_s = {1.0 / SCALE}\nreconnect_interval_s = 0.05\n'
-                f'[motion]\nplan = "schedule"\nschedule_file = "meet.toml"\n'
+                f'[motion]\nplan = "schedule"\nschedule_file = "{schedule_file}"\n'
                 f'[state]\ndir = "state-{rid}"\nsnapshot_every = 50\n'
                 f'[slam]\nmetres_per_count = 3.068e-5\n'
                 f'[team]\nteam = "{TEAM}"\nkey_file = "team.key"\n'
@@ -111,7 +110,7 @@ def test_three_daemons_and_mock_world_exchange_maps_where_robots_meet(tmp_path: 
             procs.append(proc)
             daemons[rid] = proc
         for rid, proc in daemons.items():
-            assert proc.wait(timeout=60) == 0, (tmp_path / f"{rid}.err").read_text()[-2000:]
+            assert proc.wait(timeout=timeout_s) == 0, (tmp_path / f"{rid}.err").read_text()[-2000:]
     finally:
         for proc in procs:
             if proc.poll() is None:
@@ -123,6 +122,27 @@ def test_three_daemons_and_mock_world_exchange_maps_where_robots_meet(tmp_path: 
                 proc.kill()
                 proc.wait()
     assert mock.returncode == 0
+
+
+def final_map_error(tmp_path: Path, rid: str) -> float:
+    from firmware_bridge.daemon.config import load_daemon_config
+    from mock_hw.world import load_world
+    from slam_core import metrics, snapshot
+    from slam_core.geometry import transform_points
+
+    cfg = load_daemon_config(tmp_path / f"{rid}.toml")
+    slam, _ = snapshot.restore((cfg.state.dir / "snapshot.bin").read_bytes(), cfg.slam)
+    world = load_world("paper")
+    start = world.robot(rid).start_pose
+    nu, _ = metrics.map_error(slam.export_map(), world.distance_to_boundary,
+                              lambda pts: transform_points(start, pts))
+    return nu
+
+
+def test_three_daemons_and_mock_world_exchange_maps_where_robots_meet(tmp_path: Path):
+    world = tmp_path / "meet.toml"
+    world.write_text(WORLD)
+    run_team(tmp_path, str(world), "meet.toml", timeout_s=60)
     status = {rid: json.loads((tmp_path / f"state-{rid}" / "status.json").read_text())
               for rid in ("r1", "r2", "r3")}
     for rid in ("r1", "r2"):
@@ -141,3 +161,25 @@ def test_three_daemons_and_mock_world_exchange_maps_where_robots_meet(tmp_path: 
         assert c["dropped_bad_tag"] == c["dropped_malformed"] == c["dropped_replay"] == 0, rid
         # r1, r2: detections and the exchange; r3 sees no one and hears nothing for it
         assert (c["accepted"] > 0) == (rid != "r3"), (rid, c)
+
+
+def test_paper_arena_r2_and_r3_exchange_r1_stays_alone(tmp_path: Path):
+    """The issue's end-to-end case: the paper arena, 200 steps at x20 in four processes."""
+    run_team(tmp_path, "paper", "paper", timeout_s=90)
+    status = {rid: json.loads((tmp_path / f"state-{rid}" / "status.json").read_text())
+              for rid in ("r1", "r2", "r3")}
+    for rid, peer in (("r2", "r3"), ("r3", "r2")):
+        completed = [e for e in rendezvous_records(tmp_path / f"state-{rid}")
+                     if e["outcome"] == "completed"]
+        assert completed and completed[0]["peer"] == peer
+        assert completed[0]["created"] + completed[0]["merged"] > 0
+        traffic = status[rid]["team"]["peers"][peer]["link"]
+        assert traffic["bytes_sent"] > 0 and traffic["bytes_received"] > 0
+        print(f"{rid}: {traffic}")  # the bytes exchanged, in the test log
+    assert not rendezvous_records(tmp_path / "state-r1")
+    for rid in ("r1", "r2", "r3"):
+        assert status[rid]["step"] >= 200
+        # simulation: nu 0.021-0.025 m over 100 seeds; the daemon's serial timing adds a little
+        nu = final_map_error(tmp_path, rid)
+        print(f"{rid}: map error {nu:.3f} m")
+        assert nu < 0.06, rid
