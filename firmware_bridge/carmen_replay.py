@@ -45,6 +45,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from firmware_bridge.simulation import RobotRun
 from mock_hw.carmen import CarmenLog, LaserScan, read_carmen
 from mock_hw.detector import DetectorModel
 from slam_core import metrics
@@ -246,60 +247,12 @@ class CloudReference:
 
 
 # ---------------------------------------------------------------------------- one robot
-@dataclass(eq=False)
-class ReplayRun:
-    """One robot's replay: time series per scan and final map, in the frame of its first
-    pose (the robot's own start frame R_j,0), and the scores."""
-
-    robot_id: str
-    seed: int
-    true_start_pose: np.ndarray
-    """(3,) corrected laser pose of the first scan, log frame."""
-    true_poses: np.ndarray
-    """(N, 3) corrected poses in the start frame."""
-    est_poses: np.ndarray
-    """(N, 3) the filter's estimates after each scan."""
-    pose_covs: np.ndarray
-    """(N, 3, 3) their covariances."""
-    step_s: np.ndarray
-    """(N,) compute time of each scan (its filter steps), seconds."""
-    landmarks: np.ndarray
-    """(N,) landmark count after each scan."""
-    map: list[dict]
-    """Final map, docs/map-export.md entries (start frame)."""
-    diverged_steps: int = 0
-    map_full_events: int = 0
-    updates: int = 0
-    nees: np.ndarray = field(init=False)
-    ate_rmse_m: float = field(init=False)
-    map_error_m: float = field(init=False)
-    """nu against the dataset cloud (nan when the map is empty)."""
-    map_errors_m: np.ndarray = field(init=False)
-
-    def score(self, reference: CloudReference) -> None:
-        """NEES per scan, ATE RMSE and nu (map taken to the log frame by the true start)."""
-        self.nees = np.array([metrics.pose_nees(t, e, c) for t, e, c in
-                              zip(self.true_poses, self.est_poses, self.pose_covs, strict=True)])
-        self.ate_rmse_m = metrics.ate_rmse(self.true_poses, self.est_poses)
-        self.map_error_m, self.map_errors_m = metrics.map_error(
-            self.map, reference.distance_to_boundary,
-            lambda pts: transform_points(self.true_start_pose, pts))
+class ReplayRun(RobotRun):
+    """One robot's replay: :class:`~firmware_bridge.simulation.RobotRun` per scan, in the
+    frame of its first pose, scored against the dataset's cloud (no coverage)."""
 
     def summary(self) -> dict:
-        """The keys of ``polyslam simulate --json`` for one run, plus the replay's counts."""
-        return {
-            "nees_mean": float(np.mean(self.nees)),
-            "map_error_m": self.map_error_m,
-            "ate_rmse_m": self.ate_rmse_m,
-            "step_ms_median": float(np.median(self.step_s) * 1e3),
-            "step_ms_p99": float(np.percentile(self.step_s, 99) * 1e3),
-            "landmarks": int(self.landmarks[-1]),
-            "map_full_events": self.map_full_events,
-            "diverged_steps": self.diverged_steps,
-            "updates": self.updates,
-            "scans": len(self.step_s),
-            "true_start_pose": [float(v) for v in self.true_start_pose],
-        }
+        return {**super().summary(), "scans": len(self.step_s)}
 
 
 class ReplayAgent:
@@ -381,7 +334,7 @@ class ReplayAgent:
                        step_s=self.step_s[:k], landmarks=self.landmarks[:k],
                        map=self.slam.export_map(), diverged_steps=self.diverged,
                        map_full_events=self.slam.map_full_events, updates=self.updates)
-        run.score(reference)
+        run.score(reference.distance_to_boundary)
         return run
 
 

@@ -39,14 +39,7 @@ def bench_scene(n_landmarks: int, room_m: float = 3.0) -> tuple[World, PolySlam]
                   motion_noise=MotionNoise(0.005, 0.0005, math.radians(0.01)))
     slam = PolySlam(SlamConfig(max_landmarks=max(SIZES)))
     for a, b in walls + far:
-        d = b - a
-        axis = 0 if abs(d[0]) >= abs(d[1]) else 1
-        u0, u1 = sorted((a[axis], b[axis]))
-        slope = d[1 - axis] / d[axis]
-        xi_ref = 0.5 * (u0 + u1)
-        c0 = a[1 - axis] + slope * (xi_ref - a[axis])
-        slam.landmarks.append(axis, xi_ref, np.array([0.0, 0.0, slope]), (u0, u1), 0)
-        slam.ekf.add_landmark(c0, np.zeros(3), 1e-4)
+        slam.insert_line(a, b, 1e-4)
     return world, slam
 
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 
@@ -54,16 +54,21 @@ class RobotRun:
     hits_world: np.ndarray | None = None
     """(K, n_s, 2) world points the rays hit (nan = no return)."""
 
-    def score(self, world: World) -> None:
+    def score(self, distance_to_boundary: Callable[[np.ndarray], np.ndarray],
+              boundary_points: np.ndarray | None = None) -> None:
+        """NEES per step, ATE RMSE, nu and (given the true boundary's points) coverage; the
+        map is taken to the reference frame by the true start pose."""
         self.nees = np.array([metrics.pose_nees(t, e, c) for t, e, c in
                               zip(self.true_poses, self.est_poses, self.pose_covs, strict=True)])
         self.ate_rmse_m = metrics.ate_rmse(self.true_poses, self.est_poses)
         to_world = lambda pts: transform_points(self.true_start_pose, pts)  # noqa: E731
         self.map_error_m, self.map_errors_m = metrics.map_error(
-            self.map, world.distance_to_boundary, to_world)
-        pts = metrics.map_points(self.map, to_world)
-        self.coverage = metrics.coverage(np.vstack(pts) if pts else np.empty((0, 2)),
-                                         world.boundary_points())
+            self.map, distance_to_boundary, to_world)
+        self.coverage = float("nan")
+        if boundary_points is not None:
+            pts = metrics.map_points(self.map, to_world)
+            self.coverage = metrics.coverage(np.vstack(pts) if pts else np.empty((0, 2)),
+                                             boundary_points)
 
     def summary(self) -> dict:
         return {
@@ -74,6 +79,8 @@ class RobotRun:
             "step_ms_p99": float(np.percentile(self.step_s, 99) * 1e3),
             "landmarks": int(self.landmarks[-1]),
             "coverage": self.coverage,
+            "map_full_events": self.map_full_events,
+            "updates": self.updates,
             "diverged_steps": self.diverged_steps,
             "true_start_pose": [float(v) for v in self.true_start_pose],
         }
@@ -155,7 +162,7 @@ class SimAgent:
                        map=self.slam.export_map(), diverged_steps=self.diverged,
                        map_full_events=self.slam.map_full_events, updates=self.updates)
         run.hits_world = self.hits_world
-        run.score(self.world)
+        run.score(self.world.distance_to_boundary, self.world.boundary_points())
         return run
 
 

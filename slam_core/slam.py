@@ -490,6 +490,23 @@ class PolySlam:
         self.landmarks.append(fit.axis, fit.xi_ref, fit.shape, fit.domain, self.step_count)
         return "created"
 
+    def insert_line(self, a: np.ndarray, b: np.ndarray, c0_var: float = 1e-4) -> int:
+        """Insert the straight boundary ``a``-``b`` (this robot's frame, metres) as a known
+        landmark, uncorrelated with the pose (a prior map; benchmarks and tests).
+        Returns its slot; raises MapFullError when the store is full."""
+        a, b = np.asarray(a, float), np.asarray(b, float)
+        d = b - a
+        axis = 0 if abs(d[0]) >= abs(d[1]) else 1
+        u0, u1 = sorted((float(a[axis]), float(b[axis])))
+        slope = d[1 - axis] / d[axis]
+        xi_ref = 0.5 * (u0 + u1)
+        slot = self.ekf.add_landmark(a[1 - axis] + slope * (xi_ref - a[axis]), np.zeros(3),
+                                     c0_var)
+        shape = np.zeros(self.config.degree)
+        shape[-1] = slope
+        self.landmarks.append(axis, xi_ref, shape, (u0, u1), self.step_count)
+        return slot
+
     # ------------------------------------------------------------------ read-out
     def landmark_fit(self, slot: int) -> PolyFit:
         lm = self.landmarks

@@ -3,11 +3,9 @@
 import numpy as np
 import pytest
 
-from firmware_bridge.simulation import run_many, run_single
-from mock_hw.robot import SimulatedRobot
+from firmware_bridge.simulation import SimAgent, run_many, run_single
 from mock_hw.world import load_world
 from slam_core.config import SlamConfig
-from slam_core.slam import PolySlam
 
 SEEDS = range(6)
 
@@ -55,23 +53,14 @@ def test_same_seed_same_result():
 
 
 def test_covariance_stays_symmetric_positive_definite():
-    world = load_world()
-    spec = world.robot("r1")
-    robot = SimulatedRobot(world, spec.start_pose, np.random.default_rng(11))
-    slam = PolySlam()
-    counts = robot.encoder_counts()
+    agent = SimAgent(load_world(), "r1", seed=11)
     worst_asym, worst_eig = 0.0, np.inf
-    for v, w in spec.schedule:
-        robot.set_velocity(v, w)
-        robot.advance(1.0)
-        new = robot.encoder_counts()
-        d = (new - counts) * slam.config.metres_per_count
-        counts = new
-        slam.step(d[0], d[1], robot.ranges())
-        P = slam.ekf.P
+    while not agent.done:
+        agent.step()
+        P = agent.slam.ekf.P
         worst_asym = max(worst_asym, float(np.max(np.abs(P - P.T))))
         worst_eig = min(worst_eig, float(np.linalg.eigvalsh(0.5 * (P + P.T)).min()))
-    assert slam.landmarks.count > 5
+    assert agent.slam.landmarks.count > 5
     assert worst_asym < 1e-12
     assert worst_eig > 0.0
 
@@ -84,19 +73,11 @@ def test_map_full_is_reported_not_raised():
     assert run.map_full_events > 0
 
 
-def test_landmark_store_and_filter_stay_aligned(paper_runs):
-    world = load_world()
-    spec = world.robot("r3")
-    robot = SimulatedRobot(world, spec.start_pose, np.random.default_rng(5))
-    slam = PolySlam()
-    counts = robot.encoder_counts()
-    for v, w in spec.schedule:
-        robot.set_velocity(v, w)
-        robot.advance(1.0)
-        new = robot.encoder_counts()
-        d = (new - counts) * slam.config.metres_per_count
-        counts = new
-        slam.step(d[0], d[1], robot.ranges())
+def test_landmark_store_and_filter_stay_aligned():
+    agent = SimAgent(load_world(), "r3", seed=5)
+    slam = agent.slam
+    while not agent.done:
+        agent.step()
         assert slam.landmarks.count == slam.ekf.n_landmarks
         ids = slam.landmarks.ids[: slam.landmarks.count]
         assert len(set(ids.tolist())) == len(ids)

@@ -21,14 +21,7 @@ DET_COV = np.diag([0.02**2, math.radians(1) ** 2, math.radians(1) ** 2])
 
 def add_wall(slam: PolySlam, a: np.ndarray, b: np.ndarray, var: float = 1e-4) -> None:
     """Insert the straight wall a-b (in the slam's own frame) as an exact landmark."""
-    d = b - a
-    axis = 0 if abs(d[0]) >= abs(d[1]) else 1
-    u0, u1 = sorted((a[axis], b[axis]))
-    slope = d[1 - axis] / d[axis]
-    xi_ref = 0.5 * (u0 + u1)
-    c0 = a[1 - axis] + slope * (xi_ref - a[axis])
-    slam.landmarks.append(axis, xi_ref, np.array([0.0, 0.0, slope]), (u0, u1), 0)
-    slam.ekf.add_landmark(c0, np.zeros(3), var)
+    slam.insert_line(a, b, var)
 
 
 def map_points_world(slam: PolySlam, frame_pose: np.ndarray) -> list[np.ndarray]:
