@@ -169,9 +169,10 @@ def test_paper_arena_r2_and_r3_exchange_r1_stays_alone(tmp_path: Path):
     status = {rid: json.loads((tmp_path / f"state-{rid}" / "status.json").read_text())
               for rid in ("r1", "r2", "r3")}
     for rid, peer in (("r2", "r3"), ("r3", "r2")):
-        completed = [e for e in rendezvous_records(tmp_path / f"state-{rid}")
-                     if e["outcome"] == "completed"]
-        assert completed and completed[0]["peer"] == peer
+        records = rendezvous_records(tmp_path / f"state-{rid}")
+        completed = [e for e in records if e["outcome"] == "completed"]
+        assert completed and completed[0]["peer"] == peer, (
+            rid, records, status[rid]["team"], (tmp_path / f"{rid}.err").read_text()[-3000:])
         assert completed[0]["created"] + completed[0]["merged"] > 0
         traffic = status[rid]["team"]["peers"][peer]["link"]
         assert traffic["bytes_sent"] > 0 and traffic["bytes_received"] > 0
