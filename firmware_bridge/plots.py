@@ -21,7 +21,7 @@ def _ellipse(center: np.ndarray, cov: np.ndarray, n_sigma: float = 3.0) -> np.nd
     return center + circle @ evecs.T
 
 
-def plot_run(run: RobotRun, world: World, path: Path) -> None:
+def plot_run(run: RobotRun, world: World, path: Path, title: str = "") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -53,7 +53,8 @@ def plot_run(run: RobotRun, world: World, path: Path) -> None:
     ax.set_aspect("equal")
     ax.set_xlabel("x1 [m]")
     ax.set_ylabel("x2 [m]")
-    ax.set_title(f"{run.robot_id}, seed {run.seed}: nu = {run.map_error_m:.3f} m, "
+    label = f"{run.robot_id} ({title})" if title else run.robot_id
+    ax.set_title(f"{label}, seed {run.seed}: nu = {run.map_error_m:.3f} m, "
                  f"ATE = {run.ate_rmse_m:.3f} m, mu = {np.mean(run.nees):.2f}, "
                  f"{len(run.map)} polynomials")
     ax.legend(loc="upper right", fontsize=8)

@@ -146,6 +146,10 @@ def run_team_mode(args: argparse.Namespace, world: World, config: SlamConfig,
     print(format_table(summary, world, "team exchange on"))
     print(format_team(summary))
     finish(args, world, summary, team_runs)
+    if args.out:  # the same robots alone, for the paper's Fig. 7 versus Fig. 8
+        write_outputs(args.out, world, {rid: min(rs, key=lambda r: r.seed)
+                                        for rid, rs in single_runs.items()},
+                      suffix="_alone", title="alone")
     return 0
 
 
@@ -234,12 +238,15 @@ def format_team(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def write_outputs(out: Path, world: World, runs: dict[str, RobotRun]) -> None:
+def write_outputs(out: Path, world: World, runs: dict[str, RobotRun], suffix: str = "",
+                  title: str = "") -> None:
     from firmware_bridge.plots import plot_run
 
     out.mkdir(parents=True, exist_ok=True)
     for rid, run in runs.items():
-        plot_run(run, world, out / f"{rid}.png")
+        plot_run(run, world, out / f"{rid}{suffix}.png", title=title)
+        if suffix:
+            continue
         export = {"robot": rid, "frame": f"{rid} start frame R_{rid},0", "seed": run.seed,
                   "degree": len(run.map[0]["coefficients"]) - 1 if run.map else None,
                   "polynomials": run.map}
