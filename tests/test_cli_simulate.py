@@ -1,0 +1,58 @@
+"""`polyslam simulate` and `polyslam bench` as a user runs them."""
+
+import json
+
+from firmware_bridge import cli
+
+
+def test_single_robot_writes_plot_map_and_summary(tmp_path, capsys):
+    out, summary = tmp_path / "out", tmp_path / "s.json"
+    code = cli.main(["simulate", "--single-robot", "--robot", "r3", "--seed", "4",
+                     "--out", str(out), "--json", str(summary)])
+    assert code == 0
+    printed = capsys.readouterr().out
+    assert "r3" in printed and "nu [m]" in printed
+    data = json.loads(summary.read_text())
+    assert data["runs"] == 1 and data["seed"] == 4
+    r3 = data["robots"]["r3"]
+    for key in ("nees_mean", "map_error_m", "ate_rmse_m", "step_ms_median", "step_ms_p99",
+                "landmarks", "true_start_pose"):
+        assert key in r3, key
+    assert r3["map_error_m"] < 0.05 and len(r3["true_start_pose"]) == 3
+    assert (out / "r3.png").stat().st_size > 10_000
+    export = json.loads((out / "r3_map.json").read_text())
+    entry = export["polynomials"][0]
+    assert entry["axis"] in ("x1", "x2") and len(entry["coefficients"]) == 4
+    assert entry["domain"][0] <= entry["domain"][1] and entry["c0_variance"] > 0
+
+
+def test_team_mode_reports_bytes_and_rendezvous(tmp_path, capsys):
+    summary = tmp_path / "team.json"
+    assert cli.main(["simulate", "--json", str(summary)]) == 0
+    data = json.loads(summary.read_text())["robots"]
+    assert data["r1"]["rendezvous"] == 0 and data["r1"]["bytes_sent"] == 0
+    for rid in ("r2", "r3"):
+        assert data[rid]["rendezvous"] == 1
+        assert 0 < data[rid]["bytes_sent"] <= 2048
+    assert "zlib" in capsys.readouterr().out
+
+
+def test_bad_world_file_is_one_line_and_exit_2(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[[boundaries]]\ntype = 'circle'\ncenter = [0, 0]\nradius_m = -2\n")
+    assert cli.main(["simulate", "--world", str(bad)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0
+    assert str(bad) in err and "boundaries[0].radius_m" in err
+
+
+def test_bad_slam_config_is_exit_2(tmp_path, capsys):
+    bad = tmp_path / "slam.toml"
+    bad.write_text("[slam]\nrho_min_m = -1\n")
+    assert cli.main(["simulate", "--single-robot", "--config", str(bad)]) == 2
+    assert "slam.rho_min_m" in capsys.readouterr().err
+
+
+def test_unknown_robot_is_exit_2(capsys):
+    assert cli.main(["simulate", "--robot", "r9"]) == 2
+    assert "r9" in capsys.readouterr().err
