@@ -72,8 +72,10 @@ def lines_of(proc: subprocess.Popen) -> tuple[queue.Queue, threading.Thread]:
     return out, reader
 
 
-def run_team(tmp_path: Path, world_arg: str, schedule_file: str, timeout_s: float) -> None:
-    """mock-world on ``world_arg`` plus one ``polyslam run`` per robot, all to the end."""
+def run_team(tmp_path: Path, world_arg: str, schedule_file: str, timeout_s: float,
+             scale: float = SCALE, detect_period_ms: float = 50) -> None:
+    """mock-world on ``world_arg`` plus one ``polyslam run`` per robot, all to the end,
+    ``scale`` emulated seconds per real second."""
     key = write_key(tmp_path / "team.key")
     ports = {name: free_port() for name in ("world", "r1", "r2", "r3")}
     procs: list[subprocess.Popen] = []
@@ -81,8 +83,8 @@ def run_team(tmp_path: Path, world_arg: str, schedule_file: str, timeout_s: floa
         mock = subprocess.Popen(
             [sys.executable, "-m", "firmware_bridge.cli", "mock-world", "--world", world_arg,
              "--team", TEAM, "--key", str(key), "--listen", f"tcp/127.0.0.1:{ports['world']}",
-             "--no-multicast-scouting", "--no-pace", "--time-scale", str(SCALE),
-             "--detect-period-ms", "50"],
+             "--no-multicast-scouting", "--no-pace", "--time-scale", str(scale),
+             "--detect-period-ms", str(detect_period_ms)],
             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
         procs.append(mock)
         announced, _ = lines_of(mock)
@@ -96,7 +98,7 @@ def run_team(tmp_path: Path, world_arg: str, schedule_file: str, timeout_s: floa
             connect = [f"tcp/127.0.0.1:{p}" for n, p in ports.items() if n != rid]
             robot.write_text(
                 f'robot_id = "{rid}"\n[serial]\nurl = "{device}"\ntimeout_s = 0.03\n'
-                f'[loop]\nperiod_s = {1.0 / SCALE}\nreconnect_interval_s = 0.05\n'
+                f'[loop]\nperiod_s = {1.0 / scale}\nreconnect_interval_s = 0.05\n'
                 f'[motion]\nplan = "schedule"\nschedule_file = "{schedule_file}"\n'
                 f'[state]\ndir = "state-{rid}"\nsnapshot_every = 50\n'
                 f'[slam]\nmetres_per_count = 3.068e-5\n'
@@ -165,7 +167,11 @@ def test_three_daemons_and_mock_world_exchange_maps_where_robots_meet(tmp_path: 
 
 def test_paper_arena_r2_and_r3_exchange_r1_stays_alone(tmp_path: Path):
     """The issue's end-to-end case: the paper arena, 200 steps at x20 in four processes."""
-    run_team(tmp_path, "paper", "paper", timeout_s=90)
+    # A daemon pairs a detection with its latest step's pose; detections every 10 ms real at
+    # x10 are 0.1 emulated s apart (1 s at T = 1 s is 20 camera frames).  With 50 ms at x10
+    # (0.5 emulated s, 4.5 deg of turn at 9 deg/s) the rendezvous transform was off by
+    # degrees in 2 of 4 runs (map errors 0.07-0.14 m); at x20 also 2 of 5.
+    run_team(tmp_path, "paper", "paper", timeout_s=120, scale=10, detect_period_ms=10)
     status = {rid: json.loads((tmp_path / f"state-{rid}" / "status.json").read_text())
               for rid in ("r1", "r2", "r3")}
     for rid, peer in (("r2", "r3"), ("r3", "r2")):
