@@ -39,6 +39,7 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -503,12 +504,14 @@ def split_log(scans: list[LaserScan], robots: int) -> list[list[LaserScan]]:
 def replay(log: CarmenLog, settings: ReplaySettings | None = None,
            overrides: dict | None = None, reference: CloudReference | None = None,
            progress: bool = False, override_source: str = "<config>",
-           exchange: bool = True) -> ReplayResult:
+           exchange: bool = True,
+           on_step: Callable[[TeamReplay], None] | None = None) -> ReplayResult:
     """Replay ``log`` as ``settings.robots`` robots and score every run.
 
     ``overrides`` is a ``[slam]`` table applied on top of :func:`replay_config`;
     ``reference`` can be passed in to reuse one cloud over several replays;
-    ``exchange=False`` replays the K robots without rendezvous (each alone).
+    ``exchange=False`` replays the K robots without rendezvous (each alone);
+    ``on_step(team)`` after every scan step (the live view).
     """
     settings = settings or ReplaySettings()
     scans = log.scans[: settings.steps] if settings.steps else log.scans
@@ -529,6 +532,8 @@ def replay(log: CarmenLog, settings: ReplaySettings | None = None,
               disable=not progress, leave=False) as bar:
         for _ in range(total):
             team.step()
+            if on_step is not None:
+                on_step(team)
             bar.update()
     runs = {a.robot_id: a.finish(reference) for a in agents}
     result = ReplayResult(dataset=log.path.name, settings=settings, config=config,
@@ -746,8 +751,17 @@ def run_carmen(args: argparse.Namespace) -> int:
     seeds = range(settings.seed, settings.seed + args.runs)
     source = str(args.config)
     show = progress_enabled(args)
+    live = None
+    if getattr(args, "rerun", None):  # the first seed, logged as it runs
+        from firmware_bridge.live_view import LiveView, ReplayLog
+
+        live = ReplayLog(LiveView(args.rerun, recording=f"replay {log.path.name}"),
+                         reference.points,
+                         len(log.scans[: settings.steps or None]) // settings.robots)
     results = [replay(log, replace(settings, seed=s), overrides, reference, progress=show,
-                      override_source=source) for s in seeds]
+                      override_source=source,
+                      on_step=live.team_step if live and s == seeds[0] else None)
+               for s in seeds]
     alone = None
     if settings.robots > 1:
         alone = [replay(log, replace(settings, seed=s), overrides, reference, progress=show,
@@ -758,16 +772,8 @@ def run_carmen(args: argparse.Namespace) -> int:
     if args.out:
         write_outputs(args.out, results[0], reference)
         print(f"wrote plots and map exports to {args.out}/", file=out)
-    if getattr(args, "rerun", None):
-        from firmware_bridge.live_view import LiveView, log_runs
-
-        view = LiveView(args.rerun, recording=f"replay {log.path.name}")
-        view.cloud(reference.points[:: max(1, len(reference.points) // 20_000)])
-        first = results[0]
-        log_runs(view, first.runs, period_s=1.0,
-                 rendezvous=[(rv.k, a, b) for rv in first.rendezvous
-                             for a, b in (rv.robots, rv.robots[::-1])])
-        view.close()
+    if live is not None:
+        live.view.close()
         if args.rerun.endswith(".rrd"):
             print(f"wrote {args.rerun} (view it: rerun {args.rerun})", file=out)
     if args.json:

@@ -190,9 +190,11 @@ class SimAgent:
         return run
 
 
-def _drive(agent: SimAgent) -> RobotRun:
+def _drive(agent: SimAgent, on_step: Callable[[SimAgent], None] | None = None) -> RobotRun:
     while not agent.done:
         agent.step()
+        if on_step is not None:
+            on_step(agent)
     return agent.finish()
 
 
@@ -207,11 +209,11 @@ def attach_dead_reckoning(run: RobotRun, baseline: RobotRun) -> None:
     run.dead_reckoning_nees_mean = float(np.mean(baseline.nees))
 
 
-def run_single(world: World, robot_id: str, seed: int, config: SlamConfig | None = None
-               ) -> RobotRun:
+def run_single(world: World, robot_id: str, seed: int, config: SlamConfig | None = None,
+               on_step: Callable[[SimAgent], None] | None = None) -> RobotRun:
     """One robot alone in ``world`` for its whole schedule, with its dead-reckoning
-    baseline."""
-    run = _drive(SimAgent(world, robot_id, seed, config))
+    baseline; ``on_step(agent)`` after every step (the live view)."""
+    run = _drive(SimAgent(world, robot_id, seed, config), on_step)
     attach_dead_reckoning(run, dead_reckoning(world, robot_id, seed, config))
     return run
 

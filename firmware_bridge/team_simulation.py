@@ -14,6 +14,7 @@ robots see each other and did not in the previous step (one exchange per contact
 from __future__ import annotations
 
 import itertools
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -122,13 +123,16 @@ class TeamSimulation:
         self._seq[rid] += 1
         return self._seq[rid]
 
-    def run(self) -> TeamRun:
+    def run(self, on_step: Callable[[TeamSimulation], None] | None = None) -> TeamRun:
+        """Every step of the world; ``on_step(self)`` after each (the live view)."""
         for _ in range(self.world.steps):
             for agent in self.agents.values():
                 if not agent.done:
                     agent.step()
             if self.exchange_enabled:
                 self.check_rendezvous()
+            if on_step is not None:
+                on_step(self)
         runs = {rid: a.finish() for rid, a in self.agents.items()}
         return TeamRun(seed=self.seed, runs=runs, counters=self.link.counters,
                        exchanges=self.exchanges, received_ids=self.received_ids)
@@ -203,8 +207,9 @@ class TeamSimulation:
 
 
 def run_team(world: World, seed: int, config: SlamConfig | None = None,
-             exchange: bool = True) -> TeamRun:
-    return TeamSimulation(world, seed, config, exchange=exchange).run()
+             exchange: bool = True,
+             on_step: Callable[[TeamSimulation], None] | None = None) -> TeamRun:
+    return TeamSimulation(world, seed, config, exchange=exchange).run(on_step)
 
 
 def common_part_scores(run: RobotRun, world: World, hits_a: np.ndarray, hits_b: np.ndarray,
@@ -247,9 +252,11 @@ class TeamJob:
     """robot -> {"team", "single"}: nu on the boundary part it and its rendezvous peer saw."""
 
 
-def run_team_job(job: tuple[World, int, SlamConfig | None]) -> TeamJob:
+def run_team_job(job: tuple[World, int, SlamConfig | None],
+                 on_step: Callable[[TeamSimulation], None] | None = None) -> TeamJob:
+    """``on_step`` watches the team run (not the robots alone, nor dead reckoning)."""
     world, seed, config = job
-    team = run_team(world, seed, config, exchange=True)
+    team = run_team(world, seed, config, exchange=True, on_step=on_step)
     single = {rid: a_run for rid, a_run in run_team(world, seed, config, exchange=False)
               .runs.items()}
     for rid in team.runs:

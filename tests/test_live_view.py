@@ -1,93 +1,201 @@
-"""The Rerun live view: a team simulation written to a .rrd and read back with Rerun's own
-reader (entities, counts, timelines), the CLI plumbing, and the daemon's footprint."""
+"""The Rerun live view: a team simulation, a CARMEN team replay and a daemon's map logged
+while they run, written to .rrd files and read back with Rerun's own reader (entities, row
+counts, timelines, what each row holds), the CLI plumbing, and the daemon's footprint."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import pytest
 from rerun.chunk import RrdReader  # rerun-sdk: in the test extra (and polyslam[view])
 
+from firmware_bridge import carmen_replay as cr
 from firmware_bridge import cli
 from firmware_bridge.cli_args import UsageError
-from firmware_bridge.live_view import LiveView, log_simulation
-from firmware_bridge.team_simulation import run_team
+from firmware_bridge.live_view import DaemonView, LiveView, ReplayLog, SimulationLog
+from firmware_bridge.simulation import run_single
+from firmware_bridge.team_simulation import TeamSimulation
+from mock_hw.carmen import CarmenLog, read_carmen
 from mock_hw.world import load_world
 
 REPO = Path(__file__).resolve().parents[1]
 WORLD = load_world()
+CSAIL = REPO / "tests/data/csail_excerpt.log.gz"
 
 
-def read_rrd(path: Path) -> tuple[Counter, dict[str, set[str]], dict[str, list]]:
-    """Rows per entity, its timelines, and the chunks' record batches (Rerun's reader)."""
-    rows: Counter = Counter()
-    timelines: dict[str, set[str]] = {}
-    batches: dict[str, list] = {}
-    for chunk in RrdReader(path).stream():
-        rows[chunk.entity_path] += chunk.num_rows
-        timelines.setdefault(chunk.entity_path, set()).update(chunk.timeline_names)
-        batches.setdefault(chunk.entity_path, []).append(chunk.to_record_batch())
-    return rows, timelines, batches
+class Rrd:
+    """Rows per entity, their timelines and, per entity, one column's values by step."""
+
+    def __init__(self, path: Path) -> None:
+        self.rows: Counter = Counter()
+        self.timelines: dict[str, set[str]] = {}
+        self._batches: dict[str, list] = {}
+        for chunk in RrdReader(path).stream():
+            self.rows[chunk.entity_path] += chunk.num_rows
+            self.timelines.setdefault(chunk.entity_path, set()).update(chunk.timeline_names)
+            self._batches.setdefault(chunk.entity_path, []).append(chunk.to_record_batch())
+
+    def by_step(self, entity: str, column: str) -> list[tuple[int, object]]:
+        """(step, the row's values) of every row of ``entity``, in step order (stable)."""
+        out = []
+        for batch in self._batches[entity]:
+            steps = batch.column("step").to_pylist() if "step" in batch.schema.names else None
+            values = batch.column(column).to_pylist()
+            out += [(steps[i] if steps else -1, values[i]) for i in range(batch.num_rows)]
+        return sorted(out, key=lambda sv: sv[0])
+
+
+def strips(value: object) -> list:
+    return value or []
 
 
 @pytest.fixture(scope="module")
 def team_rrd(tmp_path_factory):
-    team = run_team(WORLD, seed=0)
     path = tmp_path_factory.mktemp("rerun") / "team.rrd"
     view = LiveView(str(path), recording="test")
-    log_simulation(view, WORLD, team.runs, team=team)
+    sim = TeamSimulation(WORLD, seed=0)
+    team = sim.run(on_step=SimulationLog(view, WORLD).team_step)
     view.close()
-    return team, read_rrd(path)
+    return sim, team, Rrd(path)
 
 
-def test_every_robot_has_pose_covariance_rays_map_and_paths(team_rrd):
-    team, (rows, timelines, _) = team_rrd
+def test_every_robot_has_pose_covariance_rays_map_and_paths_per_step(team_rrd):
+    _, team, rrd = team_rrd
+    rows = rrd.rows
     assert rows["/polyslam/world/boundary"] == 1
     for rid, run in team.runs.items():
         base = f"/polyslam/{rid}"
-        steps = len(run.est_poses)
-        assert rows[f"{base}/pose"] == steps
-        assert rows[f"{base}/heading"] == steps
-        assert rows[f"{base}/covariance"] == steps
-        assert rows[f"{base}/rays"] == len(run.hits_world)
-        assert rows[f"{base}/map/own"] == 1 and rows[f"{base}/map/received"] == 1
-        assert rows[f"{base}/path/estimate"] >= steps // 10
-        assert {"step", "time", "log_time"} <= timelines[f"{base}/pose"]
+        steps = len(run.est_poses) - 1  # logged after each step k = 1..K
+        for entity in ("pose", "heading", "covariance", "rays", "map/own", "map/received"):
+            assert rows[f"{base}/{entity}"] == steps, entity
+        assert steps // 10 <= rows[f"{base}/path/estimate"] == rows[f"{base}/path/true"] <= steps
+        assert {"step", "time", "log_time"} <= rrd.timelines[f"{base}/pose"]
+
+
+def test_the_map_grows_step_by_step(team_rrd):
+    _, team, rrd = team_rrd
+    for rid, run in team.runs.items():
+        own = [len(strips(v)) for _, v in rrd.by_step(f"/polyslam/{rid}/map/own", "LineStrips2D:strips")]
+        assert own[0] == 0 and own[-1] > 0
+        assert len(set(own)) >= 4, own  # it changes while the robot drives, not at the end only
+        # and it is the filter's map of that step: the landmark count recorded by the run
+        assert max(own) <= max(run.landmarks)
+
+
+def test_rays_are_the_ranges_the_filter_got_from_the_estimated_sensor_poses(team_rrd):
+    sim, team, rrd = team_rrd
+    for rid in team.runs:
+        rays = rrd.by_step(f"/polyslam/{rid}/rays", "LineStrips2D:strips")
+        poses = rrd.by_step(f"/polyslam/{rid}/pose", "Points2D:positions")
+        finite = np.isfinite(sim.agents[rid].ranges).sum(axis=1)
+        assert [len(strips(v)) for _, v in rays] == finite.tolist()
+        assert finite.sum() > 0
+        reach = max(np.hypot(x, y) for x, y, _ in sim.agents[rid].slam.config.sensor_poses)
+        for (k, segs), (_, (xy,)) in zip(rays, poses, strict=True):
+            for start, end in strips(segs):
+                assert np.hypot(*np.subtract(start, xy)) <= reach + 1e-6, k
+                z = np.hypot(*np.subtract(end, start))
+                assert z <= sim.agents[rid].slam.config.max_range_m + 1e-6
 
 
 def test_received_polynomials_and_rendezvous_are_logged_apart(team_rrd):
-    team, (rows, _, batches) = team_rrd
+    sim, team, rrd = team_rrd
+    met = {ex.receiver: ex.step for ex in team.exchanges}
+    assert set(met) == {"r2", "r3"}
     for rid, run in team.runs.items():
-        # received landmarks still in the map (a later merge may have removed some)
-        received = team.received_ids[rid] & {e["id"] for e in run.map}
-        strips = batches[f"/polyslam/{rid}/map/received"][0].column("LineStrips2D:strips")
-        assert len(strips[0].as_py()) == len(received)
-        own = batches[f"/polyslam/{rid}/map/own"][0].column("LineStrips2D:strips")
-        assert len(own[0].as_py()) == len(run.map) - len(received)
-    assert any(team.received_ids[rid] for rid in team.runs)
-    met = {ex.receiver for ex in team.exchanges}
-    assert met == {"r2", "r3"}
-    for rid in team.runs:
-        assert rows[f"/polyslam/{rid}/rendezvous"] == (1 if rid in met else 0)
-    text = batches["/polyslam/r3/rendezvous/events"][0].column("TextLog:text")[0].as_py()[0]
-    assert text == "r3 met r2"
+        received = rrd.by_step(f"/polyslam/{rid}/map/received", "LineStrips2D:strips")
+        own = rrd.by_step(f"/polyslam/{rid}/map/own", "LineStrips2D:strips")
+        # nothing received before the rendezvous; at the end exactly the received landmarks
+        # still in the map, the rest own
+        assert all(not strips(v) for k, v in received if k < met.get(rid, 10**9))
+        still = team.received_ids[rid] & {e["id"] for e in run.map}
+        assert still == sim.agents[rid].slam.received_ids
+        assert len(strips(received[-1][1])) == len(still)
+        assert len(strips(own[-1][1])) == len(run.map) - len(still)
+        assert rrd.rows[f"/polyslam/{rid}/rendezvous"] == (1 if rid in met else 0)
+    assert team.received_ids["r3"] and team.received_ids["r2"]
+    (k, (text,)), = rrd.by_step("/polyslam/r3/rendezvous/events", "TextLog:text")
+    assert k == met["r3"] and text.startswith(f"r3 met r2 at step {met['r3']}: ")
 
 
-def test_simulate_rerun_option_writes_the_file(tmp_path, capsys):
-    path = tmp_path / "sim.rrd"
-    assert cli.main(["simulate", "--single-robot", "--robot", "r3", "--rerun", str(path)]) == 0
+def test_simulate_rerun_logs_the_first_seed_and_reports_the_same_figures(tmp_path, capsys):
+    """The logged seed runs in the CLI's process; its figures are those of the same seed
+    run without a view (step times aside)."""
+    path, js = tmp_path / "sim.rrd", tmp_path / "sim.json"
+    assert cli.main(["simulate", "--single-robot", "--robot", "r3", "--seed", "4",
+                     "--rerun", str(path), "--json", str(js)]) == 0
     assert f"rerun {path}" in capsys.readouterr().out
-    rows, _, _ = read_rrd(path)
-    assert rows["/polyslam/r3/pose"] > 100 and "/polyslam/r1/pose" not in rows
+    rrd = Rrd(path)
+    assert rrd.rows["/polyslam/r3/pose"] == WORLD.steps and "/polyslam/r1/pose" not in rrd.rows
+    logged = json.loads(js.read_text())["robots"]["r3"]
+    alone = run_single(WORLD, "r3", 4).summary()
+    for key in ("nees_mean", "map_error_m", "ate_rmse_m", "landmarks", "coverage",
+                "dead_reckoning_ate_rmse_m"):
+        assert logged[key] == alone[key], key
+
+
+def test_carmen_team_replay_logs_rays_map_and_rendezvous(tmp_path):
+    """The excerpt's second half driven backwards: the two robots meet at the end
+    (tests/test_carmen.py), logged while they replay."""
+    csail = read_carmen(CSAIL)
+    log = CarmenLog(path=csail.path, scans=csail.scans[:15] + csail.scans[29:14:-1])
+    settings = cr.ReplaySettings(beams_deg=cr.beam_directions(37), robots=2, seed=1)
+    path = tmp_path / "replay.rrd"
+    view = LiveView(str(path))
+    reference = cr.CloudReference.from_log(csail)
+    result = cr.replay(log, settings, overrides={"exchange_confirmed_only": False},
+                       reference=reference,
+                       on_step=ReplayLog(view, reference.points, 15).team_step)
+    view.close()
+    rrd = Rrd(path)
+    assert rrd.rows["/polyslam/world/cloud"] == 1
+    (rv,) = result.rendezvous
+    for rid, run in result.runs.items():
+        n = len(run.est_poses)
+        assert rrd.rows[f"/polyslam/{rid}/pose"] == n == 15
+        rays = rrd.by_step(f"/polyslam/{rid}/rays", "LineStrips2D:strips")
+        assert [k for k, _ in rays] == list(range(n))
+        # every beam the filter was given (37 minus the no-returns beyond max range)
+        counts = [len(strips(v)) for _, v in rays]
+        assert 0 < max(counts) <= 37 and sum(counts) > 20 * n
+        assert rrd.rows[f"/polyslam/{rid}/rendezvous"] == 1
+        received = rrd.by_step(f"/polyslam/{rid}/map/received", "LineStrips2D:strips")
+        assert strips(received[-1][1]) and all(not strips(v) for k, v in received if k < rv.k)
+
+
+def test_daemon_view_tells_own_from_received(team_rrd, tmp_path):
+    """A robot's map as `run --rerun` logs it: received = PolySlam.received_ids."""
+    sim, _, _ = team_rrd
+    slam = sim.agents["r3"].slam
+    path = tmp_path / "daemon.rrd"
+    live = DaemonView(LiveView(str(path)), "r3", map_every=10)
+    live.after_step(slam)
+    live.close(slam)
+    rrd = Rrd(path)
+    assert "/polyslam/r3/map/all" not in rrd.rows and rrd.rows["/polyslam/r3/pose"] == 1
+    received = rrd.by_step("/polyslam/r3/map/received", "LineStrips2D:strips")
+    own = rrd.by_step("/polyslam/r3/map/own", "LineStrips2D:strips")
+    assert len(strips(received[-1][1])) == len(slam.received_ids) > 0
+    assert len(strips(own[-1][1])) == slam.landmarks.count - len(slam.received_ids) > 0
 
 
 def test_rerun_missing_is_one_clear_error(monkeypatch, tmp_path):
     monkeypatch.setitem(sys.modules, "rerun", None)
     with pytest.raises(UsageError, match=r"pip install 'polyslam\[view\]'"):
         LiveView(str(tmp_path / "x.rrd"))
+
+
+def test_no_viewer_to_spawn_is_one_clear_error(monkeypatch):
+    from firmware_bridge import live_view
+
+    monkeypatch.setattr(live_view, "viewer_executable", lambda: "/nonexistent/rerun")
+    with pytest.raises(UsageError, match=r"cannot start the Rerun viewer .*--rerun FILE\.rrd"):
+        LiveView(live_view.VIEWER)
 
 
 def test_the_daemon_does_not_import_rerun_unless_asked(tmp_path):
@@ -111,8 +219,8 @@ def test_step_log_replay_is_logged_in_the_start_frame(tmp_path):
     view = LiveView(str(path))
     log_step_log(view, {"robot_id": "r7", "poses": poses, "map": [entry]})
     view.close()
-    rows, timelines, batches = read_rrd(path)
-    assert rows["/polyslam/r7/pose"] == 25 and "/polyslam/r7/covariance" not in rows
-    assert rows["/polyslam/r7/path/estimate"] == 4  # k = 0, 10, 20, 24
-    strip = batches["/polyslam/r7/map/all"][0].column("LineStrips2D:strips")[0].as_py()[0]
+    rrd = Rrd(path)
+    assert rrd.rows["/polyslam/r7/pose"] == 25 and "/polyslam/r7/covariance" not in rrd.rows
+    assert rrd.rows["/polyslam/r7/path/estimate"] == 4  # k = 0, 10, 20, 24
+    (_, (strip,)), = rrd.by_step("/polyslam/r7/map/all", "LineStrips2D:strips")
     assert abs(strip[0][1] - 0.5) < 1e-6 and abs(strip[-1][0] - 1.0) < 0.03

@@ -26,6 +26,7 @@ from firmware_bridge.cli_args import (
 )
 
 if TYPE_CHECKING:  # the heavy imports wait for `simulate` to run (fast `polyslam` start)
+    from firmware_bridge.live_view import SimulationLog
     from firmware_bridge.simulation import RobotRun
     from firmware_bridge.team_simulation import TeamRun
     from mock_hw.world import World
@@ -87,32 +88,45 @@ def run(args: argparse.Namespace) -> int:
     for rid in robot_ids:
         world.robot(rid)  # unknown ids fail here, before any work
     seeds = range(args.seed, args.seed + args.runs)
+    live = open_live_view(args, world)
     if not args.single_robot:
-        return run_team_mode(args, world, config, seeds)
+        return run_team_mode(args, world, config, seeds, live)
+    from firmware_bridge.simulation import run_single
+
     runs: dict[str, list[RobotRun]] = {rid: [] for rid in robot_ids}
-    jobs = run_many(world, robot_ids, seeds, config, workers=args.workers)
     with tqdm(total=len(robot_ids) * args.runs, desc="simulate", unit="run",
               disable=not progress_enabled(args), file=sys.stderr) as bar:
-        for result in jobs:
+        if live is not None:  # the first seed in this process, logged as it runs
+            for rid in robot_ids:
+                runs[rid].append(run_single(world, rid, seeds[0], config, on_step=live.agent_step))
+                bar.update()
+            seeds = seeds[1:]
+        for result in run_many(world, robot_ids, seeds, config, workers=args.workers) \
+                if seeds else ():
             runs[result.robot_id].append(result)
             bar.update()
     summary = summarize(runs, args.runs, args.seed)
     print(format_table(summary, world, "each robot alone"), file=report_stream(args.json))
-    finish(args, world, summary, runs)
+    finish(args, world, summary, runs, live=live)
     return 0
 
 
-def finish(args: argparse.Namespace, world: World, summary: dict,
-           runs: dict[str, list[RobotRun]], team: TeamRun | None = None) -> None:
-    if args.rerun:  # the first run, step by step, for the live view
-        from firmware_bridge.live_view import LiveView, log_simulation
+def open_live_view(args: argparse.Namespace, world: World) -> SimulationLog | None:
+    """``--rerun``: the view the first seed is logged to while it runs (None without)."""
+    if not args.rerun:
+        return None
+    from firmware_bridge.live_view import LiveView, SimulationLog
 
-        view = LiveView(args.rerun, recording=f"simulate {world.name}")
-        first = {rid: min(rs, key=lambda r: r.seed) for rid, rs in runs.items()}
-        log_simulation(view, world, first, team=team)
-        view.close()
+    return SimulationLog(LiveView(args.rerun, recording=f"simulate {world.name}"), world)
+
+
+def finish(args: argparse.Namespace, world: World, summary: dict,
+           runs: dict[str, list[RobotRun]], team: TeamRun | None = None,
+           live: SimulationLog | None = None) -> None:
+    if live is not None:
+        live.view.close()
         if args.rerun.endswith(".rrd"):
-            print(f"wrote {args.rerun} (view it: rerun {args.rerun})",
+            print(f"wrote {args.rerun} (seed {args.seed}; view it: rerun {args.rerun})",
                   file=report_stream(args.json))
     if args.out:
         write_outputs(args.out, world, {rid: min(rs, key=lambda r: r.seed)
@@ -123,16 +137,20 @@ def finish(args: argparse.Namespace, world: World, summary: dict,
 
 
 def run_team_mode(args: argparse.Namespace, world: World, config: SlamConfig,
-                  seeds: range) -> int:
+                  seeds: range, live: SimulationLog | None = None) -> int:
     from tqdm import tqdm
 
-    from firmware_bridge.team_simulation import run_team_jobs
+    from firmware_bridge.team_simulation import run_team_job, run_team_jobs
 
     robot_ids = args.robot or [r.robot_id for r in world.robots]
     jobs = []
     with tqdm(total=len(seeds), desc="simulate (team)", unit="run",
               disable=not progress_enabled(args), file=sys.stderr) as bar:
-        for job in run_team_jobs(world, seeds, config, workers=args.workers):
+        if live is not None:  # the first seed in this process, logged as it runs
+            jobs.append(run_team_job((world, seeds[0], config), on_step=live.team_step))
+            bar.update()
+            seeds = seeds[1:]
+        for job in run_team_jobs(world, seeds, config, workers=args.workers) if seeds else ():
             jobs.append(job)
             bar.update()
     team_runs = {rid: [j.team.runs[rid] for j in jobs] for rid in robot_ids}
@@ -172,7 +190,7 @@ def run_team_mode(args: argparse.Namespace, world: World, config: SlamConfig,
         }
     print(format_table(summary, world, "team exchange on"), file=report_stream(args.json))
     print(format_team(summary), file=report_stream(args.json))
-    finish(args, world, summary, team_runs, team=jobs[0].team)
+    finish(args, world, summary, team_runs, team=jobs[0].team, live=live)
     if args.out:  # the same robots alone, for the paper's Fig. 7 versus Fig. 8
         write_outputs(args.out, world, {rid: min(rs, key=lambda r: r.seed)
                                         for rid, rs in single_runs.items()},
