@@ -62,9 +62,11 @@ from slam_core.team.transform import detection_between, frame_transform
 #: The Khepera III ultrasound directions (deg), the default beams.
 KHEPERA_BEAMS_DEG = (-90.0, -45.0, 0.0, 45.0, 90.0)
 #: Estimator options of a replay (issue 14, docs/algorithm-choices.md): on the six logs,
-#: 3 seeds, 37 beams, they lowered µ on every log (3-25x), ATE on four and ν on five.
+#: 3 seeds, 37 beams, they lowered µ on every log (3-25x), ATE on four and ν on five; the
+#: scan-to-map alignment (s2) then lowered ATE on five of six.
 REPLAY_ESTIMATOR = {"association": "mahalanobis", "update_iterations": 3,
-                    "slope_uncertainty_scale": 3.0, "loop_closure_gate_chi2": 9.0}
+                    "slope_uncertainty_scale": 3.0, "loop_closure_gate_chi2": 9.0,
+                    "scan_alignment": "map"}
 #: Laser range noise (m) the filter assumes before any extra noise (SICK LMS, ~1 cm, plus
 #: the residual error of the corrected poses).
 LASER_NOISE_STD_M = 0.02

@@ -22,6 +22,7 @@ from slam_core import khepera3
 from slam_core.errors import ConfigError
 
 ASSOCIATIONS = ("euclidean", "mahalanobis", "jcbb")
+SCAN_ALIGNMENTS = ("off", "map")
 
 
 @dataclass(frozen=True)
@@ -87,6 +88,24 @@ class SlamConfig:
     merged into it by a refit, which moves the map and never the robot); > 0: before the
     merge, the new curve's offset from the landmark is an EKF measurement of the landmark
     and the pose (gated by this chi^2, 1 dof), so re-finding an old wall corrects the pose."""
+
+    scan_alignment: str = "off"
+    """choice (issue 14): ``off`` (the paper); ``map``: before the update, the step's beams
+    are aligned against the polynomials (slam_core/scan_align.py, robust point-to-curve
+    Gauss-Newton, map held fixed); the aligned pose is the first linearisation and
+    association point of the (iterated) update, and when the prediction is inconsistent
+    with it (chi^2 test below) the pose covariance is inflated along the discrepancy.
+    The beams enter the filter once, in the update.  Needs a statistical association."""
+    align_window_m: float = 0.6
+    """choice: correspondence window of the alignment's first iterate (halved per iterate
+    down to sigma_min_m)."""
+    align_max_iterations: int = 8
+    """choice: iterate budget of the alignment."""
+    align_gate_chi2: float = 0.0
+    """choice: > 0: the prediction is inconsistent with the alignment when
+    d^T (P_pose + C_align)^-1 d exceeds this (11.34: 99 % of chi^2 with 3 dof) and its pose
+    covariance is then inflated by d d^T; 0 (default) = no test (measured on the CARMEN
+    logs: the inflation let few, wrong pairings pull the heading; docs/algorithm-choices.md)."""
 
     # --- landmark lifecycle (slam_core/lifecycle.py; choices, measured in
     #     docs/algorithm-choices.md)
@@ -157,9 +176,14 @@ def validate(cfg: SlamConfig, source: str = "") -> None:
     """Range checks; raises ConfigError on the first problem."""
     _check(cfg.association in ASSOCIATIONS, "association",
            f"expected one of {', '.join(ASSOCIATIONS)}, got {cfg.association!r}", source)
+    _check(cfg.scan_alignment in SCAN_ALIGNMENTS, "scan_alignment",
+           f"expected one of {', '.join(SCAN_ALIGNMENTS)}, got {cfg.scan_alignment!r}", source)
+    _check(cfg.scan_alignment == "off" or cfg.association != "euclidean", "scan_alignment",
+           "needs a statistical association (mahalanobis or jcbb)", source)
     for name in ("max_landmarks", "degree", "eps_bad", "eps_cluster", "max_clusters",
                  "cluster_max_age_steps", "update_iterations", "candidates_per_beam",
-                 "jcbb_max_nodes", "confirm_min_support", "nis_window_steps"):
+                 "jcbb_max_nodes", "confirm_min_support", "nis_window_steps",
+                 "align_max_iterations"):
         val = getattr(cfg, name)
         _check(isinstance(val, int) and not isinstance(val, bool) and val >= 1, name,
                f"expected a positive integer, got {val!r}", source)
@@ -175,12 +199,12 @@ def validate(cfg: SlamConfig, source: str = "") -> None:
     for name in ("rho_min_m", "rho_max_m", "sigma_min_m", "sigma_max_m", "divergence_k",
                  "cluster_radius_m", "merge_gamma_m", "range_noise_std_m", "gate_chi2",
                  "wheelbase_m", "metres_per_count", "max_range_m", "max_fit_rms_m",
-                 "merge_continuation_tol_m", "free_space_margin_m"):
+                 "merge_continuation_tol_m", "free_space_margin_m", "align_window_m"):
         val = getattr(cfg, name)
         _check(isinstance(val, int | float) and math.isfinite(val) and val > 0, name,
                f"expected a finite number > 0, got {val!r}", source)
     for name in ("merge_min_overlap_m", "merge_gap_m", "wheel_slip_std", "shape_noise_std_m",
-                 "slope_uncertainty_scale", "loop_closure_gate_chi2",
+                 "slope_uncertainty_scale", "loop_closure_gate_chi2", "align_gate_chi2",
                  "position_noise_std_m", "heading_noise_std_rad", "min_range_m",
                  "min_incidence_sin"):
         val = getattr(cfg, name)

@@ -47,13 +47,16 @@ def iterate_association(P: np.ndarray, prior_pose: np.ndarray,
                         rows_at: Callable[[np.ndarray], tuple[Rows, np.ndarray]],
                         gate_chi2: float, joint_gates: np.ndarray | None,
                         max_iterations: int = 3, tol_m: float = 1e-3,
-                        tol_rad: float = 1e-3, max_nodes: int = 200) -> IteratedResult:
+                        tol_rad: float = 1e-3, max_nodes: int = 200,
+                        start_pose: np.ndarray | None = None) -> IteratedResult:
     """Re-linearise and re-associate until the pose settles; returns the final rows.
 
     ``joint_gates`` (χ² per number of pairings) turns on JCBB; None keeps the per-beam
-    Mahalanobis nearest neighbour.
+    Mahalanobis nearest neighbour.  ``start_pose`` is the first linearisation point (the
+    scan-to-map alignment's pose, slam_core.scan_align); None starts at the prior.  Only
+    the linearisation point moves: the rows always are innovations relative to the prior.
     """
-    pose = prior_pose.copy()
+    pose = (prior_pose if start_pose is None else start_pose).copy()
     chosen_rows, chosen_beams = None, np.zeros(0, np.int64)
     it = 0
     cand = 0

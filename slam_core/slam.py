@@ -37,6 +37,7 @@ from slam_core.polynomial import (
     ray_hit,
     sample_curve,
 )
+from slam_core.scan_align import AlignSettings, CurveTarget, align, body_points, check_prior
 
 SYMMETRIZE_EVERY = 10
 
@@ -57,6 +58,10 @@ class StepReport:
     map_full: int = 0
     removed: int = 0
     """provisional landmarks removed (contradicted or never confirmed)."""
+    aligned: bool = False
+    """the scan-to-map alignment gave the update's linearisation point (scan_alignment)."""
+    align_inflated: bool = False
+    """the prediction failed the alignment's consistency test; its covariance grew."""
     nis: float = 0.0
     """y^T S^-1 y of the applied update rows (0 without an update)."""
     nis_dof: int = 0
@@ -235,10 +240,11 @@ class PolySlam:
             finally:
                 ekf.pose[:] = prior
 
+        start = self._align_to_map(sensors, z, rep) if cfg.scan_alignment == "map" else None
         gates = self._joint_gates if cfg.association == "jcbb" else None
         res = iterate_association(ekf.P, prior, rows_at, cfg.gate_chi2, gates,
                                   max_iterations=cfg.update_iterations,
-                                  max_nodes=cfg.jcbb_max_nodes)
+                                  max_nodes=cfg.jcbb_max_nodes, start_pose=start)
         associated = np.zeros(len(sensors), bool)
         if res.rows is not None:
             r = res.rows
@@ -253,6 +259,39 @@ class PolySlam:
         err = lm.approximation_error(points, ekf.x[3:])
         best = np.argmin(err, axis=1)
         return associated, best, err[np.arange(len(sensors)), best]
+
+    def _align_to_map(self, sensors: np.ndarray, z: np.ndarray, rep: StepReport
+                      ) -> np.ndarray | None:
+        """Scan-to-map alignment (slam_core.scan_align) of the beams against the landmarks
+        near the robot; returns the update's first linearisation point, or None when the
+        alignment is refused.  May inflate the pose covariance (see check_prior)."""
+        cfg, ekf, lm = self.config, self.ekf, self.landmarks
+        pose = ekf.pose
+        reach = cfg.max_range_m + cfg.align_window_m
+        box = lm.bounding_boxes(ekf.x[3:])
+        near = np.flatnonzero((box[:, 0] <= pose[0] + reach) & (box[:, 2] >= pose[0] - reach)
+                              & (box[:, 1] <= pose[1] + reach) & (box[:, 3] >= pose[1] - reach))
+        if not len(near):
+            return None
+        target = CurveTarget.from_store(lm, ekf.x[3:], near)
+        pts = body_points(self._sensor_xy[sensors], self._sensor_beta[sensors], z)
+        settings = AlignSettings(window_start_m=cfg.align_window_m,
+                                 window_end_m=cfg.sigma_min_m,
+                                 max_iterations=cfg.align_max_iterations)
+        res = align(pts, self._R, pose, target, settings)
+        # refused: too few pairs, nothing constrained, or fewer close pairs than the
+        # prediction itself had (a worse fit, not a correction)
+        if res.status == "too_few" or not res.constrained.shape[1] or \
+                res.pairs < res.pairs_at_start:
+            return None
+        check = check_prior(res, pose, ekf.P[:3, :3], cfg.align_gate_chi2 or math.inf)
+        if check.inflation is not None:
+            ekf.P[:3, :3] += check.inflation
+            rep.align_inflated = True
+        rep.aligned = True
+        start = pose + check.correction
+        start[2] = math.remainder(start[2], 2.0 * math.pi)
+        return start
 
     def _candidate_rows(self, sensors: np.ndarray, z: np.ndarray, window_m: float
                         ) -> tuple[Rows, np.ndarray]:

@@ -119,9 +119,11 @@ def _ranges(pose: np.ndarray, angles: np.ndarray) -> np.ndarray:
     return out
 
 
-def _pose_error_after_one_scan(iterations: int, offset: np.ndarray) -> float:
+def _pose_error_after_one_scan(iterations: int, offset: np.ndarray,
+                               scan_alignment: str = "off") -> float:
     angles = np.radians(np.linspace(-90, 90, 37))
     cfg = SlamConfig(association="mahalanobis", update_iterations=iterations,
+                     scan_alignment=scan_alignment,
                      sensor_poses=tuple((0.0, 0.0, float(a)) for a in angles),
                      min_range_m=0.05, max_range_m=8.0, shape_noise_std_m=0.0,
                      initial_pose_std=(0.3, 0.3, math.radians(8.0)))

@@ -21,6 +21,7 @@ from firmware_bridge import carmen_replay as cr
 from firmware_bridge.cli_args import UsageError
 from firmware_bridge.commands.replay import add_carmen_arguments
 from mock_hw.carmen import CarmenLog, CarmenLogError, read_carmen
+from slam_core.config import ConfigError
 from slam_core.errors import InputFileError
 from slam_core.geometry import compose, wrap_angle
 
@@ -256,8 +257,12 @@ def test_replay_config_matches_settings():
     assert cfg.range_noise_std_m == pytest.approx(math.hypot(cr.LASER_NOISE_STD_M, 0.03))
     assert cfg.max_range_m == settings.max_range_m and cfg.eps_cluster == 12
     assert (cfg.association, cfg.update_iterations) == ("mahalanobis", 3)  # REPLAY_ESTIMATOR
-    paper = cr.replay_config(settings, np.radians([0.0]), {"association": "euclidean"})
+    assert cfg.scan_alignment == "map"
+    paper = cr.replay_config(settings, np.radians([0.0]), {"association": "euclidean",
+                                                           "scan_alignment": "off"})
     assert paper.association == "euclidean" and paper.loop_closure_gate_chi2 > 0
+    with pytest.raises(ConfigError, match="scan_alignment"):  # the alignment needs it
+        cr.replay_config(settings, np.radians([0.0]), {"association": "euclidean"})
 
 
 def test_replay_accuracy_on_the_excerpt(csail, csail_reference):
