@@ -54,6 +54,7 @@ from slam_core import metrics
 from slam_core.config import SlamConfig, config_from_mapping, read_slam_table
 from slam_core.errors import InputFileError
 from slam_core.geometry import compose, drive, inverse, transform_points, wrap_angle
+from slam_core.scan_align import AlignSettings, PointTarget, align, fuse_increment
 from slam_core.slam import PolySlam
 from slam_core.team import wire
 from slam_core.team.exchange import PeerLedger, integrate_map_delta, map_delta_entries, mark_sent
@@ -67,6 +68,15 @@ KHEPERA_BEAMS_DEG = (-90.0, -45.0, 0.0, 45.0, 90.0)
 REPLAY_ESTIMATOR = {"association": "mahalanobis", "update_iterations": 3,
                     "slope_uncertainty_scale": 3.0, "loop_closure_gate_chi2": 9.0,
                     "scan_alignment": "map"}
+#: Scan-to-scan alignment of the laser odometry (``ReplaySettings.scan_odometry``): a wide
+#: first window (a 1 m step with the odometry's heading error), bounded iterations.
+SCAN_TO_SCAN = AlignSettings(window_start_m=1.0, window_end_m=0.1, max_iterations=12)
+#: χ² (3 dof, 99.9 %) beyond which the alignment contradicts the wheels and is not used.
+SCAN_TO_SCAN_GATE_CHI2 = 16.27
+#: Added to the alignment's covariance: (JᵀWJ)⁻¹ of ~200 point-to-line pairs claims 2 mm /
+#: 0.06°, while its increments differ from the corrected poses' by 2.4 cm / 0.3° (median,
+#: CSAIL; the corrected poses carry errors of their own).
+SCAN_TO_SCAN_FLOOR_COV = np.diag([0.025**2, 0.025**2, math.radians(0.3) ** 2])
 #: Laser range noise (m) the filter assumes before any extra noise (SICK LMS, ~1 cm, plus
 #: the residual error of the corrected poses).
 LASER_NOISE_STD_M = 0.02
@@ -150,6 +160,10 @@ class ReplaySettings:
     """Line of sight: no cloud point within this distance of the segment between robots."""
     max_landmarks: int = 512
     """L_max: buildings need far more slots than the Khepera arena's 128."""
+    scan_odometry: bool = False
+    """Fuse the wheel odometry with a scan-to-scan alignment of the *other* beams of the
+    laser (every beam the filter is not given, previous scan against current): laser
+    odometry, independent of the filter's own ranges.  A Khepera has no such scan."""
 
     def __post_init__(self) -> None:
         if not self.beams_deg:
@@ -265,12 +279,15 @@ class ReplayRun(RobotRun):
 
     dead_reckoning_poses: np.ndarray | None = None
     """(K, 3) the same odometry integrated alone, robot frame."""
+    scan_odometry_scans: int = 0
+    """Scans whose prediction used the scan-to-scan alignment (``scan_odometry``)."""
 
     def summary(self) -> dict:
         dr = (None if self.dead_reckoning_poses is None else
               metrics.ate_rmse(self.true_poses, self.dead_reckoning_poses))
         return {**super().summary(), "scans": len(self.step_s),
-                "dead_reckoning_ate_rmse_m": dr}
+                "dead_reckoning_ate_rmse_m": dr,
+                "scan_odometry_scans": self.scan_odometry_scans}
 
 
 class ReplayAgent:
@@ -300,6 +317,7 @@ class ReplayAgent:
         self.k = 0
         self.diverged = 0
         self.updates = 0
+        self.scan_odometry_used = 0
 
     @property
     def done(self) -> bool:
@@ -329,8 +347,15 @@ class ReplayAgent:
             increment = compose(inverse(self.scans[k - 1].pose), self.scans[k].pose)
             wheels = self.settings.odometry.measure(increment, self._odometry_rng)
         t0 = time.perf_counter()
-        for i, (dl, dr) in enumerate(wheels):
-            rep = slam.step(float(dl), float(dr), z if i == len(wheels) - 1 else no_ranges)
+        if self.settings.scan_odometry and k:
+            # one prediction by the fused increment, then the ranges with no further motion
+            slam.predict_increment(*self._scan_odometry(wheels))
+            wheels_in_filter = np.zeros((1, 2))
+        else:
+            wheels_in_filter = wheels
+        for i, (dl, dr) in enumerate(wheels_in_filter):
+            last = i == len(wheels_in_filter) - 1
+            rep = slam.step(float(dl), float(dr), z if last else no_ranges)
             self.diverged += rep.diverged
             self.updates += rep.updates
         self.step_s[k] = time.perf_counter() - t0
@@ -341,6 +366,29 @@ class ReplayAgent:
         self.ranges[k] = z
         self.k += 1
         self.record()
+
+    def _scan_odometry(self, wheels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The wheel odometry of scan k fused with the scan-to-scan alignment of the beams
+        the filter does not get (slam_core.scan_align): increment and covariance."""
+        odo, cov = self.slam.odometry_increment(wheels)
+        prev, cur = self.scans[self.k - 1], self.scans[self.k]
+        reference = PointTarget(self._other_beam_points(prev))
+        noise_var = LASER_NOISE_STD_M**2 + self.settings.range_noise_std_m**2
+        result = align(self._other_beam_points(cur), noise_var, odo, reference,
+                       SCAN_TO_SCAN)
+        fused, fused_cov, accepted = fuse_increment(odo, cov, result, SCAN_TO_SCAN_GATE_CHI2,
+                                                    SCAN_TO_SCAN_FLOOR_COV)
+        self.scan_odometry_used += accepted
+        return fused, fused_cov
+
+    def _other_beam_points(self, scan: LaserScan) -> np.ndarray:
+        """Laser-frame points of the returns of every beam except the filter's, in beam
+        order, within the replay's maximum range."""
+        r = scan.ranges_m.copy()
+        r[self.beam_index] = np.nan
+        ok = np.isfinite(r) & (r <= self.settings.max_range_m)
+        a = scan.angles_rad[ok]
+        return np.stack([r[ok] * np.cos(a), r[ok] * np.sin(a)], 1)
 
     def record(self) -> None:
         """Store the filter's estimate as the one of the latest scan (also after a merge)."""
@@ -357,7 +405,8 @@ class ReplayAgent:
                        step_s=self.step_s[:k], landmarks=self.landmarks[:k],
                        map=self.slam.export_map(), diverged_steps=self.diverged,
                        map_full_events=self.slam.map_full_events, updates=self.updates,
-                       dead_reckoning_poses=self.dead_reckoning_poses[:k])
+                       dead_reckoning_poses=self.dead_reckoning_poses[:k],
+                       scan_odometry_scans=self.scan_odometry_used)
         run.score(reference.distance_to_boundary)
         return run
 
@@ -581,7 +630,7 @@ def summarize(results: list[ReplayResult], alone: list[ReplayResult] | None = No
         row: dict = {key: _mean([p[key] for p in per])
                      for key in ("nees_mean", "map_error_m", "ate_rmse_m", "landmarks",
                                  "map_full_events", "diverged_steps", "updates",
-                                 "dead_reckoning_ate_rmse_m")}
+                                 "dead_reckoning_ate_rmse_m", "scan_odometry_scans")}
         row["step_ms_median"] = float(np.median(steps) * 1e3)
         row["step_ms_p99"] = float(np.percentile(steps, 99) * 1e3)
         row["scans"] = per[0]["scans"]
@@ -713,7 +762,7 @@ def settings_from_args(args: argparse.Namespace) -> ReplaySettings:
     odometry = OdometryModel(*(args.odometry_noise or ()))
     base = ReplaySettings()
     chosen = {"max_range_m": args.max_range, "range_noise_std_m": args.range_noise,
-              "steps": args.steps}
+              "steps": args.steps, "scan_odometry": getattr(args, "scan_odometry", None)}
     return replace(
         base, beams_deg=beam_directions(args.beams, args.angles, args.fov_deg),
         odometry=odometry, seed=args.seed, robots=args.robots,

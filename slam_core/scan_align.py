@@ -211,14 +211,28 @@ class PriorCheck:
     correction) when the test fails, else None."""
 
 
+def _constrained_cov(result: AlignResult, extra_cov: np.ndarray | None) -> np.ndarray:
+    """(r, r) covariance of the alignment along its constrained directions (scaled
+    coordinates), plus ``extra_cov`` (3, 3, pose units) projected on them."""
+    S = np.array([1.0, 1.0, LEVER_M])
+    U = result.constrained
+    lam = np.einsum("ij,jk,ki->i", U.T, result.information / np.outer(S, S), U)
+    C = np.diag(result.variance_factor / lam)
+    if extra_cov is not None:
+        C = C + U.T @ (np.asarray(extra_cov, float) * np.outer(S, S)) @ U
+    return C
+
+
 def check_prior(result: AlignResult, prior_pose: np.ndarray, P_pose: np.ndarray,
-                gate_chi2: float) -> PriorCheck:
+                gate_chi2: float, floor_cov: np.ndarray | None = None) -> PriorCheck:
     """Is the predicted pose (covariance ``P_pose``) consistent with the alignment?
 
     Over the r constrained directions, ``d² = dᵀ (P + C)⁻¹ d``.  Above ``gate_chi2`` the
     prediction was over-confident (odometry beyond its model, an earlier bad update): the
     caller adds ``d dᵀ`` to the pose block, after which ``d`` is within one standard
     deviation — uncertainty, not evidence; the beams still enter the filter only once.
+    ``floor_cov`` (3, 3) is added to the alignment's own covariance (errors it does not
+    model: correlated residuals, the reference's own error).
     """
     S = np.array([1.0, 1.0, LEVER_M])
     d = np.asarray(result.pose, float) - prior_pose
@@ -228,12 +242,41 @@ def check_prior(result: AlignResult, prior_pose: np.ndarray, P_pose: np.ndarray,
         return PriorCheck(np.zeros(3), 0.0, None)
     dc = U.T @ (S * d)
     d = (U @ dc) / S                                     # only what the scan constrains
-    A = result.information / np.outer(S, S)
-    lam = np.einsum("ij,jk,ki->i", U.T, A, U)
-    M = U.T @ (P_pose * np.outer(S, S)) @ U + np.diag(result.variance_factor / lam)
+    M = U.T @ (P_pose * np.outer(S, S)) @ U + _constrained_cov(result, floor_cov)
     m2 = float(dc @ np.linalg.solve(M, dc))
     inflation = np.outer(d, d) if m2 > gate_chi2 else None
     return PriorCheck(d, m2, inflation)
+
+
+def fuse_increment(odometry: np.ndarray, odometry_cov: np.ndarray, result: AlignResult,
+                   gate_chi2: float, floor_cov: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Fuse a wheel-odometry pose increment with a scan-to-scan alignment of the same
+    motion (``result``, started at ``odometry``), in information form over the directions
+    the alignment constrains: ``Λ = C_odo⁻¹ + A``, ``δ = odo + Λ⁻¹ A (δ_align − odo)``,
+    ``A`` the inverse of the alignment's covariance plus ``floor_cov``.
+
+    The two are independent when the alignment used beams the filter never sees.  Refused
+    (the odometry returned unchanged, False) when the alignment is ``too_few`` or its
+    correction fails the χ² test of :func:`check_prior` with ``gate_chi2``.
+    """
+    odometry = np.asarray(odometry, float)
+    C = np.asarray(odometry_cov, float)
+    if result.status == "too_few" or not result.constrained.shape[1]:
+        return odometry, C, False
+    check = check_prior(result, odometry, C, gate_chi2, floor_cov)
+    if check.inflation is not None:
+        return odometry, C, False
+    S = np.array([1.0, 1.0, LEVER_M])
+    U = result.constrained
+    Cc = _constrained_cov(result, floor_cov)
+    A = (U @ np.linalg.solve(Cc, U.T)) * np.outer(S, S)  # information, constrained part
+    info = np.linalg.inv(C) + A
+    cov = np.linalg.inv(info)
+    cov = 0.5 * (cov + cov.T)
+    fused = odometry + cov @ (A @ check.correction)
+    fused[2] = math.remainder(fused[2], 2.0 * math.pi)
+    return fused, cov, True
 
 
 # ---------------------------------------------------------------------------- targets
@@ -342,4 +385,4 @@ class PointTarget:
 
 
 __all__ = ["AlignResult", "AlignSettings", "CurveTarget", "PointTarget", "PriorCheck",
-           "Target", "align", "body_points", "check_prior", "to_world"]
+           "Target", "align", "body_points", "check_prior", "fuse_increment", "to_world"]

@@ -223,6 +223,40 @@ class PolySlam:
         self._finish(rep, t2)
         return rep
 
+    # ------------------------------------------------------------------ odometry
+    def odometry_increment(self, wheels_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pose increment (3,) in the body frame at the start, and its covariance (3, 3),
+        of the wheel travels ``wheels_m`` (n, 2) ``[Δl, Δr]`` driven one after the other,
+        under this filter's motion model (the same noise as n prediction steps)."""
+        cfg = self.config
+        scratch = PolyEKF(0, np.zeros(3), np.zeros((3, 3)))
+        for dl, dr in np.asarray(wheels_m, float).reshape(-1, 2).tolist():
+            scratch.predict(dl, dr, cfg.wheelbase_m,
+                            (math.sqrt((cfg.wheel_slip_std * dl) ** 2 + self._quant_var),
+                             math.sqrt((cfg.wheel_slip_std * dr) ** 2 + self._quant_var)),
+                            (cfg.position_noise_std_m, cfg.position_noise_std_m,
+                             cfg.heading_noise_std_rad))
+        return scratch.pose.copy(), scratch.P.copy()
+
+    def predict_increment(self, delta: np.ndarray, cov: np.ndarray) -> None:
+        """Prediction by a measured pose increment ``delta`` (body frame, e.g. the wheel
+        odometry fused with a scan-to-scan alignment, slam_core.scan_align.fuse_increment)
+        of covariance ``cov``: x ← x ⊕ δ, P_pose ← F P F^T + G cov G^T, P_pose,map ← F P."""
+        ekf = self.ekf
+        x1, x2, th = ekf.pose.tolist()
+        dx, dy, dth = (float(v) for v in delta)
+        c, s = math.cos(th), math.sin(th)
+        ekf.pose[:] = (x1 + c * dx - s * dy, x2 + s * dx + c * dy,
+                       math.remainder(th + dth, 2.0 * math.pi))
+        F = np.eye(3)
+        F[0, 2], F[1, 2] = -s * dx - c * dy, c * dx - s * dy
+        G = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        P = ekf.P
+        P[:3, :3] = F @ P[:3, :3] @ F.T + G @ np.asarray(cov, float) @ G.T
+        if ekf.n_landmarks:
+            P[:3, 3:] = F @ P[:3, 3:]
+            P[3:, :3] = P[:3, 3:].T
+
     def _update_statistical(self, sensors: np.ndarray, z: np.ndarray, window_m: float,
                             rep: StepReport) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Mahalanobis / JCBB association with an iterated update (slam_core.iterated).

@@ -281,6 +281,22 @@ def test_replay_accuracy_on_the_excerpt(csail, csail_reference):
     assert float(np.mean(nu)) < 0.15
 
 
+def test_scan_odometry_halves_the_dead_reckoning_error_on_the_excerpt(csail, csail_reference):
+    """Wheel slip 2 %, the five Khepera beams (too few to map the corridor): fusing the
+    odometry with the scan-to-scan alignment of the other laser beams, 5 seeds, at least
+    halves the dead-reckoning ATE and is used on nearly every scan."""
+    ate, dead, used = [], [], []
+    for seed in range(5):
+        settings = cr.ReplaySettings(seed=seed, scan_odometry=True,
+                                     odometry=cr.OdometryModel(wheel_slip_std=0.02))
+        run = cr.replay(csail, settings, reference=csail_reference).runs["r1"]
+        ate.append(run.ate_rmse_m)
+        dead.append(run.summary()["dead_reckoning_ate_rmse_m"])
+        used.append(run.scan_odometry_scans / (len(run.step_s) - 1))
+    assert np.mean(ate) < 0.5 * np.mean(dead)
+    assert min(used) > 0.9
+
+
 def test_replay_with_perfect_odometry_is_accurate():
     """Zero odometry noise and 2 cm of range noise: what is left is the filter's own error."""
     log = read_carmen(ACES)

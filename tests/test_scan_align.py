@@ -142,3 +142,44 @@ def test_scan_alignment_needs_a_statistical_association():
     with pytest.raises(ConfigError, match="scan_alignment"):
         SlamConfig(association="mahalanobis", scan_alignment="icp")
     PolySlam(SlamConfig(association="mahalanobis", scan_alignment="map"))
+
+
+def test_prediction_by_the_odometry_increment_equals_the_wheel_steps():
+    """odometry_increment + predict_increment (one prediction) gives the pose, pose
+    covariance and pose-map cross terms of the same wheel travels predicted step by step."""
+    cfg = SlamConfig()
+    wheels = np.array([[-0.05, 0.05], [0.8, 0.8], [0.02, -0.02]])
+    a, b = PolySlam(cfg), PolySlam(cfg)
+    for s in (a, b):
+        s.insert_line((0.0, 2.0), (4.0, 2.0), c0_var=1e-4)
+        s.ekf.pose[:] = (0.3, -0.2, 0.7)
+        s.ekf.P[:3, 3] = s.ekf.P[3, :3] = (1e-6, -2e-6, 1e-7)
+    for dl, dr in wheels:
+        a.step(float(dl), float(dr), np.full(cfg.n_sensors, np.nan))
+    b.predict_increment(*b.odometry_increment(wheels))
+    assert b.ekf.pose == pytest.approx(a.ekf.pose, abs=1e-12)
+    # the per-step W and quantisation noise enter the same way in both
+    assert b.ekf.P == pytest.approx(a.ekf.P, rel=1e-9, abs=1e-15)
+
+
+def test_fusion_of_odometry_and_a_degenerate_alignment_only_corrects_what_it_constrains():
+    from slam_core.scan_align import fuse_increment
+
+    target = CurveTarget(np.array([0]), np.array([0.0]), np.array([[0.0, 0.0, 0.0]]),
+                         np.array([[-50.0, 50.0]]), np.array([2.0]))
+    angles = np.radians(np.linspace(20, 160, 25))
+    pts = body_points(np.zeros((25, 2)), angles, 2.0 / np.sin(angles))  # true pose 0
+    odo = np.array([0.05, 0.03, math.radians(1.0)])
+    C = np.diag([0.03**2, 0.03**2, math.radians(1.5) ** 2])
+    res = align(pts, NOISE_M**2, odo, target)
+    fused, cov, used = fuse_increment(odo, C, res, 16.27)
+    assert used
+    assert fused[0] == pytest.approx(odo[0], abs=1e-3)       # along the wall: the wheels
+    assert abs(fused[1]) < 0.005 and abs(fused[2]) < math.radians(0.2)
+    assert cov[0, 0] == pytest.approx(C[0, 0], rel=0.05)
+    assert cov[1, 1] < 0.1 * C[1, 1] and cov[2, 2] < 0.1 * C[2, 2]
+    # an alignment 0.5 m away from a tight odometry is refused, the odometry kept
+    far = align(pts, NOISE_M**2, np.array([0.0, 0.5, 0.0]), target)
+    kept, kept_cov, used = fuse_increment(np.array([0.0, 0.5, 0.0]), np.diag([1e-4] * 3),
+                                          far, 16.27)
+    assert not used and kept[1] == 0.5 and kept_cov[1, 1] == 1e-4

@@ -129,6 +129,10 @@ def add_carmen_arguments(parser: argparse.ArgumentParser) -> None:
     p("--detection-range", type=positive_float, default=None, metavar="M",
       help="robots detect each other within this range with a clear line of sight "
            "(judged from the scan cloud; default 3 m)")
+    p("--scan-odometry", action="store_true", default=None,
+      help="fuse the odometry with a scan-to-scan alignment of the laser beams the filter "
+           "is NOT given (laser odometry, independent of the filter's ranges; a Khepera "
+           "has no such scan)")
     p("--config", type=Path, metavar="FILE",
       help="TOML file whose [slam] table overrides the replay's filter configuration")
     p("--out", type=output_dir, metavar="DIR",
