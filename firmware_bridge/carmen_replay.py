@@ -225,6 +225,7 @@ def replay_config(settings: ReplaySettings, sensor_angles_rad: np.ndarray,
         **REPLAY_ESTIMATOR,
         max_landmarks=settings.max_landmarks,
         sensor_poses=tuple((0.0, 0.0, float(a)) for a in sensor_angles_rad),
+        beam_half_angle_rad=(0.0,),  # a laser beam is a thin ray
         min_range_m=0.05,
         max_range_m=settings.max_range_m,
         range_noise_std_m=math.hypot(LASER_NOISE_STD_M, settings.range_noise_std_m),

@@ -12,11 +12,12 @@ range reading, i.e. odometry alone.  A SLAM whose ATE is not below it has not he
 
 from __future__ import annotations
 
+import math
 import os
 import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -100,6 +101,24 @@ class RobotRun:
         }
 
 
+def sensor_config(world: World, config: SlamConfig | None) -> SlamConfig:
+    """The filter's configuration for a robot of ``world``: its range sensors' beam is the
+    world's (a thin ray for ``model = "ray"``, the sonar's half-angle and specular limit
+    otherwise), unless ``config`` sets a beam other than the default — the robot
+    configuration describes the robot's hardware, and here the hardware is the world's."""
+    config = config or SlamConfig()
+    default = SlamConfig()
+    if (config.beam_half_angle_rad != default.beam_half_angle_rad
+            or config.specular_limit_rad != default.specular_limit_rad):
+        return config
+    sensor = world.range_sensor
+    if sensor.model == "ray":
+        return replace(config, beam_half_angle_rad=(0.0,))
+    return replace(config,
+                   beam_half_angle_rad=(math.radians(sensor.sonar.beam_half_angle_deg),),
+                   specular_limit_rad=(math.radians(sensor.sonar.specular_limit_deg),))
+
+
 class SimAgent:
     """One simulated robot with its own filter, stepping through its control schedule and
     recording what the metrics need.  ``sense=False`` runs dead reckoning: the robot moves
@@ -116,6 +135,7 @@ class SimAgent:
         self.robot = SimulatedRobot(world, self.spec.start_pose,
                                     np.random.default_rng([seed, index]),
                                     sensor_rng=np.random.default_rng([seed, index, 1]))
+        config = sensor_config(world, config)
         self.slam = PolySlam(config)
         self._start_inv = inverse(self.spec.start_pose)
         k_total = len(self.spec.schedule)

@@ -23,6 +23,8 @@ from slam_core.errors import ConfigError
 
 ASSOCIATIONS = ("euclidean", "mahalanobis", "jcbb")
 SCAN_ALIGNMENTS = ("off", "map")
+SHORTER_READINGS = ("extract", "drop")
+BEAM_WINDOWS = ("rho", "sigma")
 
 
 @dataclass(frozen=True)
@@ -48,6 +50,10 @@ class SlamConfig:
     """R: neighbour radius for clustering unmapped points."""
     merge_gamma_m: float = 0.35
     """gamma_M: overlap LMS error below which two polynomials are merged."""
+    merge_gate_chi2: float = 0.0
+    """choice: 0 = the paper's fixed gamma_M; > 0: two overlapping polynomials are merged
+    when gamma^2 <= this x (var c0_a + var c0_b + ||P_pose|| + 2 shape_noise^2), a chi^2
+    test (1 dof) of "one boundary" (gamma_M then only bounds the search)."""
 
     # --- extraction / association (choices)
     merge_min_overlap_m: float = 0.05
@@ -138,6 +144,28 @@ class SlamConfig:
     max_range_m: float = khepera3.US_MAX_RANGE_M
     sensor_poses: tuple[tuple[float, float, float], ...] = khepera3.ULTRASOUND_POSES
     """(x_m, y_m, heading_rad) of each range sensor in the body frame."""
+    beam_half_angle_rad: tuple[float, ...] = (khepera3.US_BEAM_HALF_ANGLE_RAD,)
+    """per sensor (one value: every sensor): half-angle of its beam (TOML
+    ``beam_half_angle_deg``, a list or one number).  > 0: the beam-aware model
+    (slam_core/beam_model.py) predicts the first echo inside the cone; 0: the paper's thin
+    ray along the axis.  Simulation: the world's sensor unless set otherwise."""
+    specular_limit_rad: tuple[float, ...] = (khepera3.US_SPECULAR_LIMIT_RAD,)
+    """per sensor (one value: every sensor): largest incidence at which a smooth surface
+    still echoes back (TOML ``specular_limit_deg``); beam model only."""
+    corner_ends: bool = True
+    """beam model: a landmark's end point inside the beam answers at any incidence (a
+    landmark most often ends where it meets another wall: a corner reflector)."""
+    beam_window: str = "rho"
+    """beam model: a reading within ``rho`` (or ``sigma``) of the first echo predicted from
+    the map is that landmark's (an update row, then gated by ``beam_gate_chi2``)."""
+    beam_gate_chi2: float = 9.0
+    """beam model: update gate y^2 / S (1 dof) on the rows the association kept; a row
+    outside it is neither an update nor a new landmark's point."""
+    shorter_readings: str = "extract"
+    """beam model: a reading shorter than the first echo predicted from the map (by more than
+    the window: something in between) goes to landmark extraction (``extract``: how the map
+    grows) or is dropped (``drop``).  A longer one (the predicted surface did not answer:
+    specular loss, multipath) is always rejected."""
 
     # --- motion model
     wheelbase_m: float = khepera3.WHEELBASE_M
@@ -165,6 +193,13 @@ class SlamConfig:
     def n_sensors(self) -> int:
         return len(self.sensor_poses)
 
+    def sensor_beams(self) -> tuple[tuple[float, float], ...]:
+        """(half-angle, specular limit) in radians of each sensor."""
+        n = self.n_sensors
+        half = self.beam_half_angle_rad * (n if len(self.beam_half_angle_rad) == 1 else 1)
+        spec = self.specular_limit_rad * (n if len(self.specular_limit_rad) == 1 else 1)
+        return tuple(zip(half, spec, strict=True))
+
 
 def _check(cond: bool, key: str, problem: str, source: str = "") -> None:
     if not cond:
@@ -190,7 +225,12 @@ def validate(cfg: SlamConfig, source: str = "") -> None:
     val = cfg.provisional_max_age_steps
     _check(isinstance(val, int) and not isinstance(val, bool) and val >= 0,
            "provisional_max_age_steps", f"expected an integer >= 0, got {val!r}", source)
-    for name in ("remove_contradicted", "exchange_confirmed_only"):
+    for name, allowed in (("shorter_readings", SHORTER_READINGS),
+                          ("beam_window", BEAM_WINDOWS)):
+        val = getattr(cfg, name)
+        _check(val in allowed, name, f"expected one of {', '.join(allowed)}, got {val!r}",
+               source)
+    for name in ("remove_contradicted", "exchange_confirmed_only", "corner_ends"):
         _check(isinstance(getattr(cfg, name), bool), name,
                f"expected true or false, got {getattr(cfg, name)!r}", source)
     _check(1 <= cfg.degree <= 5, "degree", f"must be 1..5, got {cfg.degree}", source)
@@ -199,12 +239,14 @@ def validate(cfg: SlamConfig, source: str = "") -> None:
     for name in ("rho_min_m", "rho_max_m", "sigma_min_m", "sigma_max_m", "divergence_k",
                  "cluster_radius_m", "merge_gamma_m", "range_noise_std_m", "gate_chi2",
                  "wheelbase_m", "metres_per_count", "max_range_m", "max_fit_rms_m",
-                 "merge_continuation_tol_m", "free_space_margin_m", "align_window_m"):
+                 "merge_continuation_tol_m", "free_space_margin_m", "align_window_m",
+                 "beam_gate_chi2"):
         val = getattr(cfg, name)
         _check(isinstance(val, int | float) and math.isfinite(val) and val > 0, name,
                f"expected a finite number > 0, got {val!r}", source)
     for name in ("merge_min_overlap_m", "merge_gap_m", "wheel_slip_std", "shape_noise_std_m",
                  "slope_uncertainty_scale", "loop_closure_gate_chi2", "align_gate_chi2",
+                 "merge_gate_chi2",
                  "position_noise_std_m", "heading_noise_std_rad", "min_range_m",
                  "min_incidence_sin"):
         val = getattr(cfg, name)
@@ -223,11 +265,22 @@ def validate(cfg: SlamConfig, source: str = "") -> None:
     _check(len(cfg.sensor_poses) >= 1 and all(
         len(p) == 3 and all(math.isfinite(v) for v in p) for p in cfg.sensor_poses),
         "sensor_poses", "expected a list of [x_m, y_m, heading] rows", source)
+    for name, top in (("beam_half_angle_rad", math.pi / 2), ("specular_limit_rad", math.pi / 2)):
+        val = getattr(cfg, name)
+        _check(isinstance(val, tuple) and len(val) in (1, cfg.n_sensors) and all(
+            isinstance(v, int | float) and not isinstance(v, bool) and 0 <= v < top
+            for v in val), name.replace("_rad", "_deg"),
+            f"expected one angle in [0, 90) deg, or one per sensor ({cfg.n_sensors})", source)
 
 
 #: TOML keys that are given in degrees for readability, mapped to the field they set.
 _DEGREE_KEYS = {
     "heading_noise_std_deg": "heading_noise_std_rad",
+}
+#: per-sensor angles given in degrees: a list (one per sensor) or one number for all
+_SENSOR_DEGREE_KEYS = {
+    "beam_half_angle_deg": "beam_half_angle_rad",
+    "specular_limit_deg": "specular_limit_rad",
 }
 
 
@@ -248,8 +301,16 @@ def config_from_mapping(table: dict[str, Any], source: str = "<config>",
                 raise ConfigError(f"{prefix}: expected a number, got {val!r}")
             changes[_DEGREE_KEYS[key]] = math.radians(val)
             continue
-        if key not in known or key in _DEGREE_KEYS.values():
-            allowed = sorted((set(known) - set(_DEGREE_KEYS.values())) | set(_DEGREE_KEYS))
+        if key in _SENSOR_DEGREE_KEYS:
+            items = val if isinstance(val, list) else [val]
+            if not items or not all(isinstance(v, int | float) and not isinstance(v, bool)
+                                    for v in items):
+                raise ConfigError(f"{prefix}: expected a number or a list of numbers (deg)")
+            changes[_SENSOR_DEGREE_KEYS[key]] = tuple(math.radians(v) for v in items)
+            continue
+        hidden = set(_DEGREE_KEYS.values()) | set(_SENSOR_DEGREE_KEYS.values())
+        if key not in known or key in hidden:
+            allowed = sorted((set(known) - hidden) | set(_DEGREE_KEYS) | set(_SENSOR_DEGREE_KEYS))
             raise ConfigError(f"{prefix}: unknown key (known: {', '.join(allowed)})")
         default = getattr(base, key)
         if key in ("initial_pose_std", "threshold_p0_std"):

@@ -20,6 +20,12 @@ MAX_WHEEL_SPEED_MPS = 0.298
 US_MIN_RANGE_M = 0.20
 US_MAX_RANGE_M = 4.0
 
+#: Ultrasound beam: -6 dB two-way half-angle and the specular limit (largest incidence
+#: that still echoes back).  No Khepera III figure is published: the emulator's defaults
+#: (mock_hw/sonar.py, docs/sonar-model.md), which are values of comparable parts.
+US_BEAM_HALF_ANGLE_RAD = math.radians(12.5)
+US_SPECULAR_LIMIT_RAD = math.radians(25.0)
+
 #: Ultrasound mounting poses (x_m, y_m, heading_rad), sensors US1..US5.
 ULTRASOUND_POSES: tuple[tuple[float, float, float], ...] = (
     (0.005, 0.060, math.radians(90.0)),

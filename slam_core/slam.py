@@ -22,6 +22,7 @@ import numpy as np
 
 from slam_core import lifecycle
 from slam_core.association import Rows, chi2_gates
+from slam_core.beam_model import first_echo
 from slam_core.clusters import ClusterSet
 from slam_core.config import SlamConfig
 from slam_core.consistency import NisMonitor
@@ -62,6 +63,10 @@ class StepReport:
     """the scan-to-map alignment gave the update's linearisation point (scan_alignment)."""
     align_inflated: bool = False
     """the prediction failed the alignment's consistency test; its covariance grew."""
+    longer: int = 0
+    """beam model: readings rejected as longer than the first echo predicted from the map."""
+    shorter: int = 0
+    """beam model: readings shorter than the first echo predicted (something in between)."""
     nis: float = 0.0
     """y^T S^-1 y of the applied update rows (0 without an update)."""
     nis_dof: int = 0
@@ -105,6 +110,11 @@ class PolySlam:
         self._quant_var = cfg.metres_per_count**2 / 6.0
         self._R = cfg.range_noise_std_m**2 + cfg.shape_noise_std_m**2
         self._row_index = np.arange(cfg.n_sensors)
+        beams = cfg.sensor_beams()
+        self._half = [h for h, _ in beams]
+        self._cos_half = [math.cos(h) for h, _ in beams]
+        self._cos_spec = [math.cos(b) for _, b in beams]
+        self._beam_on = any(h > 0 for h in self._half)
         self._joint_gates = chi2_gates(cfg.n_sensors)
 
     # ------------------------------------------------------------------ step
@@ -156,6 +166,10 @@ class PolySlam:
         if cfg.association != "euclidean" and n:
             # statistical association; the beams left over are placed at the posterior
             near, best, eps = self._update_statistical(sensors, z, sigma, rep)
+            good = extend = near.nonzero()[0][:0]
+        elif self._beam_on and n:
+            window = sigma if cfg.beam_window == "sigma" else rho
+            near, best, eps = self._update_beam(sensors, z, origins, phis, window, rep)
             good = extend = near.nonzero()[0][:0]
         else:
             near = eps <= rho
@@ -327,6 +341,74 @@ class PolySlam:
         start[2] = math.remainder(start[2], 2.0 * math.pi)
         return start
 
+    def _update_beam(self, sensors: np.ndarray, z: np.ndarray, origins: np.ndarray,
+                     phis: np.ndarray, window_m: float, rep: StepReport
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Association and update with the beam-aware model (slam_core/beam_model.py).
+
+        Each reading is compared with the first echo the map predicts: the nearest of the
+        landmarks' predicted echoes in that sensor's beam.  Within ``window_m`` of it: an
+        update row on that landmark (then gated by ``beam_gate_chi2``); longer by more:
+        the predicted surface did not answer (specular loss, multipath), rejected;
+        shorter by more, or no landmark answering: something not in the map, for
+        extraction (or dropped, ``shorter_readings``).  Returns ``(consumed (k,) bool,
+        best (k,), eps (k,))`` like :meth:`_update_statistical`: the readings that are
+        not for extraction, and for the others the nearest landmark and approximation
+        error of their axis point at the posterior pose."""
+        cfg, lm, ekf = self.config, self.landmarks, self.ekf
+        k = len(sensors)
+        # candidates: landmarks whose bounding box may reach into the beam (its circumscribed
+        # circle seen from the sensor overlaps the cone) within the maximum range
+        box = lm.bounding_boxes(ekf.x[3:])
+        centre = 0.5 * (box[:, :2] + box[:, 2:])
+        radius = 0.5 * np.hypot(box[:, 2] - box[:, 0], box[:, 3] - box[:, 1]) + 0.01
+        d = centre[None, :, :] - origins[:, None, :]
+        dist = np.hypot(d[..., 0], d[..., 1])
+        off = np.abs((np.arctan2(d[..., 1], d[..., 0]) - phis[:, None] + math.pi)
+                     % (2.0 * math.pi) - math.pi)
+        width = np.arcsin(np.minimum(radius[None, :] / np.maximum(dist, 1e-9), 1.0))
+        half = np.array(self._half)[sensors]
+        beam, slot = (((off <= half[:, None] + width) | (dist <= radius[None, :]))
+                      & (dist - radius[None, :] <= cfg.max_range_m)).nonzero()
+        consumed = np.zeros(k, bool)
+        if len(beam):
+            y, H_pose, H_c0, ok = self._range_rows(slot, sensors[beam], origins[beam],
+                                                   phis[beam], z[beam])
+            # per reading, the landmark of the nearest predicted echo (largest y = z - h)
+            pick = np.full(k, -1)
+            for i in ok.nonzero()[0]:
+                b = beam[i]
+                if pick[b] < 0 or y[i] > y[pick[b]]:
+                    pick[b] = i
+            rows = []
+            for b in range(k):
+                i = pick[b]
+                if i < 0:
+                    continue
+                if y[i] > window_m:  # longer than predicted: the surface stayed silent
+                    consumed[b] = True
+                    rep.longer += 1
+                elif y[i] < -window_m:  # shorter: something in between
+                    rep.shorter += 1
+                    consumed[b] = cfg.shorter_readings == "drop"
+                else:
+                    consumed[b] = True
+                    rows.append(i)
+            if rows:
+                r = np.array(rows)
+                accepted = ekf.update(y[r], H_pose[r], H_c0[r], slot[r], self._R,
+                                      gate_chi2=cfg.beam_gate_chi2)
+                rep.updates = int(np.count_nonzero(accepted))
+                rep.gated = len(r) - rep.updates
+                rep.nis, rep.nis_dof = ekf.last_nis, ekf.last_dof
+                lifecycle.record_support(lm, slot[r][accepted], self.step_count,
+                                         cfg.confirm_min_support)
+        origins, phis = self._rays(sensors)
+        points = origins + z[:, None] * np.stack([np.cos(phis), np.sin(phis)], 1)
+        err = lm.approximation_error(points, ekf.x[3:])
+        best = np.argmin(err, axis=1)
+        return consumed, best, err[np.arange(k), best]
+
     def _candidate_rows(self, sensors: np.ndarray, z: np.ndarray, window_m: float
                         ) -> tuple[Rows, np.ndarray]:
         """Every (beam, landmark) pairing within ``window_m`` (approximation error, the
@@ -405,6 +487,9 @@ class PolySlam:
         dt/dphi = -t (p' d_u' - d_v') / g, chained through o(theta) and phi = theta + beta.
         Returns ``(y (k,), H_pose (k, 3), H_c0 (k,), ok (k,) bool)``; ``ok`` is False where
         the ray misses the landmark's domain or grazes it (that row's values are zero).
+        A sensor with a beam half-angle > 0 gets the first echo of the beam-aware model
+        (slam_core/beam_model.py) instead; ``ok`` is then False where the landmark sends
+        nothing back into the beam.
 
         The rows are gathered as arrays once and solved in plain floats: with a handful of
         rays per step, numpy's per-call cost exceeds the arithmetic (measured in
@@ -418,9 +503,23 @@ class PolySlam:
         rows = zip(lm.axis[slots].tolist(), lm.xi_ref[slots].tolist(),
                    lm.shape[slots].tolist(), self.ekf.x[3 + slots].tolist(),
                    lm.domain[slots].tolist(), origins.tolist(), phis.tolist(), z.tolist(),
-                   self._sensor_xy[sensors].tolist(), strict=True)
-        for i, (axis, xi_ref, coeffs, c0, (lo, hi), (o1, o2), phi, zi, (sx, sy)) in \
+                   self._sensor_xy[sensors].tolist(), sensors.tolist(), strict=True)
+        half, cos_half, cos_spec = self._half, self._cos_half, self._cos_spec
+        for i, (axis, xi_ref, coeffs, c0, (lo, hi), (o1, o2), phi, zi, (sx, sy), sensor) in \
                 enumerate(rows):
+            do1_dth = -sx * sin_th - sy * cos_th
+            do2_dth = sx * cos_th - sy * sin_th
+            if half[sensor] > 0.0:
+                echo = first_echo(axis, xi_ref, coeffs, c0, lo, hi, o1, o2, phi,
+                                  cos_half[sensor], half[sensor], cos_spec[sensor],
+                                  self.config.corner_ends)
+                if echo is None:
+                    continue
+                t, dt_d1, dt_d2, dt_dphi, H_c0[i], _ = echo
+                H_pose[i] = (dt_d1, dt_d2, dt_d1 * do1_dth + dt_d2 * do2_dth + dt_dphi)
+                y[i] = zi - t if innovation else t
+                ok[i] = True
+                continue
             c, s = math.cos(phi), math.sin(phi)
             if axis == 0:
                 hit = ray_hit(xi_ref, coeffs, c0, lo, hi, o1, o2, c, s, zi)
@@ -437,8 +536,6 @@ class PolySlam:
             dt_dou, dt_dov = -slope / g, 1.0 / g
             dt_d1, dt_d2 = (dt_dou, dt_dov) if axis == 0 else (dt_dov, dt_dou)
             dt_dphi = -t * (slope * du_dphi - dv_dphi) / g
-            do1_dth = -sx * sin_th - sy * cos_th
-            do2_dth = sx * cos_th - sy * sin_th
             H_pose[i] = (dt_d1, dt_d2, dt_d1 * do1_dth + dt_d2 * do2_dth + dt_dphi)
             y[i] = zi - t if innovation else t
             H_c0[i] = -1.0 / g
@@ -617,6 +714,9 @@ class PolySlam:
         g = self.config.merge_gamma_m
         near = ((box[:, 0] <= pts[:, 0].max() + g) & (box[:, 2] >= pts[:, 0].min() - g)
                 & (box[:, 1] <= pts[:, 1].max() + g) & (box[:, 3] >= pts[:, 1].min() - g))
+        pose_var = position_norm(self.ekf.P)
+        if self.config.merge_gate_chi2 > 0:
+            best_gamma = math.inf
         for slot in np.flatnonzero(near):
             slot = int(slot)
             if slot == exclude:
@@ -626,7 +726,17 @@ class PolySlam:
             if gamma is None:
                 # "p2 included into p" seen from the other side
                 gamma = self._overlap_error_of_slot_on(slot, fit)
-            if gamma is not None and gamma < best_gamma:
+            if gamma is None:
+                continue
+            if self.config.merge_gate_chi2 > 0:
+                # statistical test: gamma against the spread two estimates of one boundary
+                # would show (both c0s, the pose, the cubics' approximation error)
+                var = (fit.c0_var + float(self.ekf.P[3 + slot, 3 + slot]) + pose_var
+                       + 2.0 * self.config.shape_noise_std_m ** 2)
+                if gamma * gamma > self.config.merge_gate_chi2 * var:
+                    continue
+                gamma = gamma / math.sqrt(var)  # rank candidates by the normalised error
+            if gamma < best_gamma:
                 best, best_gamma = slot, gamma
         if best is None and self.config.merge_gap_m > 0:
             best = self._continuation_candidate(fit, np.flatnonzero(near), exclude)

@@ -39,12 +39,33 @@ def test_toml_overrides(tmp_path):
     ({"no_such_key": 1}, "no_such_key"),
     ({"sensor_poses": [[0, 0]]}, "sensor_poses"),
     ({"degree": True}, "degree"),
+    ({"beam_half_angle_deg": [10, 10]}, "beam_half_angle_deg"),
+    ({"beam_half_angle_deg": 95}, "beam_half_angle_deg"),
+    ({"specular_limit_deg": "wide"}, "specular_limit_deg"),
+    ({"specular_limit_rad": [0.3]}, "specular_limit_rad"),
+    ({"shorter_readings": "keep"}, "shorter_readings"),
+    ({"beam_window": "tau"}, "beam_window"),
+    ({"corner_ends": 1}, "corner_ends"),
 ])
 def test_bad_values_name_file_and_key(table, key):
     with pytest.raises(ConfigError) as info:
         config_from_mapping(table, source="robot.toml")
     assert str(info.value).startswith("robot.toml: slam.")
     assert key in str(info.value)
+
+
+def test_sensor_beams_per_sensor_or_for_all(tmp_path):
+    path = tmp_path / "robot.toml"
+    path.write_text("[slam]\nbeam_half_angle_deg = 7.5\n"
+                    "specular_limit_deg = [20, 21, 22, 23, 24]\n")
+    beams = load_config(path).sensor_beams()
+    assert [h for h, _ in beams] == pytest.approx([math.radians(7.5)] * 5)
+    assert [b for _, b in beams] == pytest.approx([math.radians(a) for a in (20, 21, 22, 23, 24)])
+    # the default is the emulator's sonar (mock_hw/sonar.py)
+    from mock_hw.sonar import SonarModel
+    h, b = SlamConfig().sensor_beams()[0]
+    assert math.degrees(h) == pytest.approx(SonarModel().beam_half_angle_deg)
+    assert math.degrees(b) == pytest.approx(SonarModel().specular_limit_deg)
 
 
 def test_unreadable_and_malformed_files(tmp_path):

@@ -11,6 +11,7 @@ import pytest
 
 from firmware_bridge.simulation import run_many
 from mock_hw.world import load_world
+from slam_core.config import SlamConfig
 
 SEEDS = range(3)
 
@@ -21,6 +22,9 @@ def r2_runs():
     for name in ("paper", "paper-ideal"):
         out[name] = sorted(run_many(load_world(name), ["r2"], SEEDS, workers=1),
                            key=lambda r: r.seed)
+    thin_ray = SlamConfig(beam_half_angle_rad=(0.0,))
+    out["paper, thin ray"] = sorted(run_many(load_world("paper"), ["r2"], SEEDS, thin_ray,
+                                             workers=1), key=lambda r: r.seed)
     return out
 
 
@@ -44,3 +48,14 @@ def test_the_sonar_costs_map_accuracy(r2_runs):
     # the same seeds: the model the filter assumes is no longer the truth
     assert honest.mean() > 2.0 * ideal.mean(), (honest, ideal)
     assert honest.mean() < 0.5  # a map, not noise (100 runs: 0.146 m, p95 0.40 m)
+
+
+def test_the_beam_model_beats_the_thin_ray_on_the_sonar(r2_runs):
+    """The same seeds with the paper's thin-ray model: every run's map and pose are worse.
+    Basis (issue 13, r2 alone, docs/algorithm-choices.md): thin ray, seeds 0-29: nu 0.162 m,
+    mu 71; beam model, seeds 0-19: nu 0.102 m, mu 28; seeds 0-2: nu 0.05 / 0.11 / 0.25 m
+    against 0.07 / 0.14 / 0.43 m, mu 7 / 20 / 152 against 9 / 178 / 542."""
+    beam, ray = r2_runs["paper"], r2_runs["paper, thin ray"]
+    for b, r in zip(beam, ray, strict=True):
+        assert b.map_error_m < r.map_error_m, (b.seed, b.map_error_m, r.map_error_m)
+        assert np.mean(b.nees) < np.mean(r.nees), (b.seed, np.mean(b.nees), np.mean(r.nees))

@@ -4,15 +4,20 @@ differences."""
 import math
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mock_hw.world import World
+from slam_core.config import SlamConfig
 from slam_core.slam import PolySlam
 
+RAY = SlamConfig(beam_half_angle_rad=(0.0,))
+"""The thin ray along the axis (the paper's model); the default is the sonar's beam."""
 
-def slam_with(axis, xi_ref, shape, c0, domain, pose):
-    slam = PolySlam()
+
+def slam_with(axis, xi_ref, shape, c0, domain, pose, config=RAY):
+    slam = PolySlam(config)
     slam.landmarks.append(axis, xi_ref, np.asarray(shape, float), domain, 0)
     slam.ekf.add_landmark(c0, np.zeros(3), 0.01)
     slam.ekf.pose[:] = pose
@@ -53,10 +58,11 @@ def test_predicted_range_agrees_with_world_ray_caster(axis, b3, b2, b1, px, dist
 @given(axis=st.sampled_from([0, 1]), b3=st.floats(-0.2, 0.2), b2=st.floats(-0.3, 0.3),
        b1=st.floats(-0.5, 0.5), c0=st.floats(-0.2, 0.2), px=st.floats(-0.5, 0.5),
        dist=st.floats(0.5, 1.5), th=st.floats(-math.pi, math.pi))
-def test_jacobian_agrees_with_finite_differences(axis, b3, b2, b1, c0, px, dist, th):
+@pytest.mark.parametrize("config", [RAY, SlamConfig()], ids=["ray", "beam"])
+def test_jacobian_agrees_with_finite_differences(config, axis, b3, b2, b1, c0, px, dist, th):
     pose = np.zeros(3)
     pose[axis], pose[1 - axis], pose[2] = px, -dist, th
-    slam = slam_with(axis, 0.1, [b3, b2, b1], c0, (-2.0, 2.0), pose)
+    slam = slam_with(axis, 0.1, [b3, b2, b1], c0, (-2.0, 2.0), pose, config)
     for sensor in range(slam.config.n_sensors):
         out = slam.predicted_range(0, sensor, dist)
         if out is None:
@@ -74,7 +80,8 @@ def test_jacobian_agrees_with_finite_differences(axis, b3, b2, b1, c0, px, dist,
             slam.ekf.x[i] -= h
             minus = slam.predicted_range(0, sensor, t)
             slam.ekf.x[:] = x0
-            if plus is None or minus is None:
+            if plus is None or minus is None or abs(plus[0] - minus[0]) > 1e-3:
+                # the beam model switches between answering points: not differentiable
                 ok = False
                 break
             numeric[i] = (plus[0] - minus[0]) / (2 * h)

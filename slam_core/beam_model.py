@@ -1,0 +1,191 @@
+"""Beam-aware range prediction: the first echo a wide-beam sonar hears from a polynomial.
+
+A sonar reports the time of flight of the *nearest* surface point inside its beam cone
+that sends the sound back (Leonard & Durrant-Whyte 1992; mock_hw/sonar.py is the
+emulator's version).  A smooth surface sends it back only near normal incidence (the
+specular limit); a corner of two walls sends it back from any direction.  For one sensor
+(origin ``o``, axis heading ``phi``, half-angle ``alpha``, specular limit ``beta``) and one
+polynomial landmark, the first echo is the nearest of:
+
+* the **perpendicular foot**: the curve point nearest to ``o``, where the incidence is 0,
+  when it lies inside the cone (a wall answers with its perpendicular distance);
+* an **end point** of the landmark inside the cone, if its incidence is under ``beta`` or
+  ``corner_ends`` is set (a landmark's end is most often where it meets another wall);
+* where a **cone edge** ray ``phi +- alpha`` meets the curve, when its incidence there is
+  under ``beta`` (the perpendicular foot is outside the beam, but the wall still faces it).
+
+Jacobians: for the foot and the end points r = |P - o| with P at a stationary (foot) or
+fixed (end) abscissa, so dr/dc0 = (P_v - o_v) / r, dr/do = -(P - o) / r, dr/dphi = 0
+(envelope theorem for the foot).  For a cone edge it is the ray's Jacobian along the edge
+(as in slam_core.slam's thin-ray rows).  Plain floats: a step evaluates a handful of these.
+"""
+
+from __future__ import annotations
+
+import math
+
+FOOT, END, EDGE = 1, 2, 3
+"""Which kind of point answered (for reports and tests)."""
+
+_SAMPLES = 9
+
+
+def _eval(coeffs: list[float], w: float) -> tuple[float, float, float]:
+    """p - c0, p' and p'' at offset ``w`` (Horner)."""
+    val = der = der2 = 0.0
+    for b in coeffs:
+        der2 = der2 * w + 2.0 * der
+        der = der * w + val
+        val = val * w + b
+    der2 = der2 * w + 2.0 * der
+    der = der * w + val
+    val = val * w
+    return val, der, der2
+
+
+def first_echo(axis: int, xi_ref: float, coeffs: list[float], c0: float, lo: float,
+               hi: float, o1: float, o2: float, phi: float, cos_half: float, half_rad: float,
+               cos_spec: float, corner_ends: bool = True
+               ) -> tuple[float, float, float, float, float, int] | None:
+    """Predicted first echo of the sensor at world ``(o1, o2)`` with axis heading ``phi``
+    (rad) from the landmark ``v = c0 + sum b (u - xi_ref)^j`` on ``u in [lo, hi]`` of
+    variate ``axis``.
+
+    ``cos_half`` = cos(alpha), ``half_rad`` = alpha, ``cos_spec`` = cos(beta).  Returns
+    ``(r, dr/do1, dr/do2, dr/dphi, dr/dc0, kind)`` or ``None`` when the landmark sends
+    nothing back into this beam.
+    """
+    if axis == 0:
+        ou, ov = o1, o2
+        du, dv = math.cos(phi), math.sin(phi)
+    else:
+        ou, ov = o2, o1
+        du, dv = math.sin(phi), math.cos(phi)
+    best: tuple[float, float, float, float, float, int] | None = None
+
+    # --- nearest curve point over the domain: samples, then Newton on the stationarity
+    # condition f(u) = (u - ou) + (p(u) - ov) p'(u) = 0 inside the bracketing samples
+    span = hi - lo
+    j_best, d_best = 0, math.inf
+    us, vs = [], []
+    for j in range(_SAMPLES):
+        u = lo + span * j / (_SAMPLES - 1)
+        val, _, _ = _eval(coeffs, u - xi_ref)
+        v = val + c0
+        us.append(u)
+        vs.append(v)
+        d = (u - ou) ** 2 + (v - ov) ** 2
+        if d < d_best:
+            j_best, d_best = j, d
+    a = lo + span * max(j_best - 1, 0) / (_SAMPLES - 1)
+    b = lo + span * min(j_best + 1, _SAMPLES - 1) / (_SAMPLES - 1)
+    u = lo + span * j_best / (_SAMPLES - 1)
+    kind = FOOT
+    for _ in range(12):
+        val, der, der2 = _eval(coeffs, u - xi_ref)
+        pv = val + c0 - ov
+        f = (u - ou) + pv * der
+        g = 1.0 + der * der + pv * der2
+        step = f / g if g > 0.0 else (b - a) * (-0.5 if f < 0 else 0.5)
+        nu = u - step
+        if nu <= a:
+            nu = a
+        elif nu >= b:
+            nu = b
+        if abs(nu - u) < 1e-10:
+            u = nu
+            break
+        u = nu
+    if u <= lo + 1e-9 or u >= hi - 1e-9:
+        u = lo if u <= lo + 1e-9 else hi
+        kind = END
+    val, der, _ = _eval(coeffs, u - xi_ref)
+    eu, ev = u - ou, val + c0 - ov
+    r = math.hypot(eu, ev)
+    if r > 1e-9 and eu * du + ev * dv >= r * cos_half:
+        if kind == FOOT or corner_ends or abs(ev - der * eu) >= r * cos_spec * math.sqrt(
+                1.0 + der * der):
+            return _point_rows(axis, eu, ev, r, kind)
+        # an end seen too obliquely: look at the other candidates
+
+    # --- the nearest point is outside the beam: the ends inside it, the cone's edges
+    for ue in (lo, hi):
+        val, der, _ = _eval(coeffs, ue - xi_ref)
+        eu, ev = ue - ou, val + c0 - ov
+        r = math.hypot(eu, ev)
+        if r <= 1e-9 or eu * du + ev * dv < r * cos_half:
+            continue
+        if not corner_ends and abs(ev - der * eu) < r * cos_spec * math.sqrt(1.0 + der * der):
+            continue
+        if best is None or r < best[0]:
+            best = _point_rows(axis, eu, ev, r, END)
+    for sign in (1.0, -1.0):
+        psi = phi + sign * half_rad
+        if axis == 0:
+            eu_d, ev_d = math.cos(psi), math.sin(psi)
+            deu, dev = -ev_d, eu_d
+        else:
+            eu_d, ev_d = math.sin(psi), math.cos(psi)
+            deu, dev = ev_d, -eu_d
+        hit = _ray_cross(coeffs, xi_ref, c0, us, vs, ou, ov, eu_d, ev_d)
+        if hit is None:
+            continue
+        t, slope = hit
+        g = slope * eu_d - ev_d
+        norm = math.sqrt(1.0 + slope * slope)
+        # |cos incidence| = |d . n| with n = (-p', 1) / norm
+        if abs(g) < cos_spec * norm or (best is not None and t >= best[0]):
+            continue
+        dt_dou, dt_dov = -slope / g, 1.0 / g
+        dt_dphi = -t * (slope * deu - dev) / g
+        if axis == 0:
+            best = (t, dt_dou, dt_dov, dt_dphi, -1.0 / g, EDGE)
+        else:
+            best = (t, dt_dov, dt_dou, dt_dphi, -1.0 / g, EDGE)
+    return best
+
+
+def _ray_cross(coeffs: list[float], xi_ref: float, c0: float, us: list[float],
+               vs: list[float], ou: float, ov: float, du: float, dv: float
+               ) -> tuple[float, float] | None:
+    """Nearest t > 0 where the ray o + t d crosses the curve between two of its samples
+    (``us``, ``vs``), and p' there; None when it crosses none.  The crossing is where
+    c(u) = d_u (p(u) - o_v) - d_v (u - o_u) changes sign, refined by safeguarded secant
+    steps (a double crossing between two samples is missed)."""
+    best = None
+    c_prev = du * (vs[0] - ov) - dv * (us[0] - ou)
+    for j in range(1, len(us)):
+        c_next = du * (vs[j] - ov) - dv * (us[j] - ou)
+        if (c_prev <= 0.0) != (c_next <= 0.0):
+            a, b, ca, cb = us[j - 1], us[j], c_prev, c_next
+            u = a
+            for _ in range(30):
+                u = b - cb * (b - a) / (cb - ca) if cb != ca else 0.5 * (a + b)
+                val, _, _ = _eval(coeffs, u - xi_ref)
+                cu = du * (val + c0 - ov) - dv * (u - ou)
+                if abs(cu) < 1e-12:
+                    break
+                # keep the bracket (Illinois: halve the stale end's value)
+                if (cu <= 0.0) == (cb <= 0.0):
+                    b, cb = u, cu
+                    ca *= 0.5
+                else:
+                    a, ca = u, cu
+                    cb *= 0.5
+                if abs(b - a) < 1e-12:
+                    break
+            val, der, _ = _eval(coeffs, u - xi_ref)
+            t = du * (u - ou) + dv * (val + c0 - ov)
+            if t > 0.0 and (best is None or t < best[0]):
+                best = (t, der)
+        c_prev = c_next
+    return best
+
+
+def _point_rows(axis: int, eu: float, ev: float, r: float, kind: int
+                ) -> tuple[float, float, float, float, float, int]:
+    """r = |P - o| for a point P fixed on the curve (or stationary on it)."""
+    dr_dou, dr_dov = -eu / r, -ev / r
+    if axis == 0:
+        return r, dr_dou, dr_dov, 0.0, ev / r, kind
+    return r, dr_dov, dr_dou, 0.0, ev / r, kind
