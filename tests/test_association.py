@@ -125,6 +125,7 @@ def _pose_error_after_one_scan(iterations: int, offset: np.ndarray,
     cfg = SlamConfig(association="mahalanobis", update_iterations=iterations,
                      scan_alignment=scan_alignment,
                      sensor_poses=tuple((0.0, 0.0, float(a)) for a in angles),
+                     beam_half_angle_rad=(0.0,),  # a laser scan: thin rays
                      min_range_m=0.05, max_range_m=8.0, shape_noise_std_m=0.0,
                      initial_pose_std=(0.3, 0.3, math.radians(8.0)))
     slam = PolySlam(cfg)

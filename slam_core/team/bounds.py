@@ -134,7 +134,8 @@ def entry_measures(entries: Sequence[PolyEntry], sender_pose: Sequence[float],
         length = seg.sum(axis=1)
         kappa = np.abs(ddv) / (1.0 + dv**2) ** 1.5
         kappa_mid = 0.5 * (kappa[:, 1:] + kappa[:, :-1])
-        vertices = 1.0 + (np.sqrt(kappa_mid / (8.0 * bounds.sag_m)) * seg).sum(axis=1)
+        # a chain has its two end points at least (a straight entry: exactly those)
+        vertices = 2.0 + (np.sqrt(kappa_mid / (8.0 * bounds.sag_m)) * seg).sum(axis=1)
     return {"domain": dom[:, 1] - dom[:, 0], "radius": radius,
             "slope": np.abs(dv).max(axis=1), "second": np.abs(ddv).max(axis=1),
             "length": length, "vertices": vertices}
