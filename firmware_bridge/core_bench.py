@@ -8,6 +8,7 @@ a map of fixed size N.
 from __future__ import annotations
 
 import math
+import os
 import time
 import tracemalloc
 from collections.abc import Callable
@@ -44,7 +45,10 @@ def bench_scene(n_landmarks: int, room_m: float = 3.0) -> tuple[World, PolySlam]
 
 
 def _drive(world: World, slam: PolySlam, steps: int, seed: int,
-           on_step: Callable[[object], None] | None = None) -> list[tuple[float, object]]:
+           on_step: Callable[[object], None] | None = None
+           ) -> list[tuple[float, float, object]]:
+    """``steps`` steps of the bench scene; (wall s, process CPU s, report) of each step
+    (or ``on_step(report)`` instead of the list)."""
     robot = SimulatedRobot(world, np.array([0.3, 0.0, math.pi / 2]), np.random.default_rng(seed))
     robot.set_velocity(0.05, 0.05 / 0.3)
     counts = robot.encoder_counts()
@@ -55,18 +59,19 @@ def _drive(world: World, slam: PolySlam, steps: int, seed: int,
         d = (new - counts) * slam.config.metres_per_count
         counts = new
         ranges = robot.ranges()
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         rep = slam.step(float(d[0]), float(d[1]), ranges)
+        t1, c1 = time.perf_counter(), time.process_time()
         if on_step:
             on_step(rep)
         else:
-            out.append((time.perf_counter() - t0, rep))
+            out.append((t1 - t0, c1 - c0, rep))
     return out
 
 
 def _filterpy_pair(slam: PolySlam, rows: tuple, reps: int) -> tuple[float, float, float]:
-    """Median seconds of (filterpy predict+update, our predict+update, our update alone)
-    for the same work."""
+    """Median process CPU seconds of (filterpy predict+update, our predict+update, our
+    update alone) for the same work."""
     from filterpy.kalman import ExtendedKalmanFilter
 
     y, Hp, Hc, slots = rows
@@ -87,23 +92,24 @@ def _filterpy_pair(slam: PolySlam, rows: tuple, reps: int) -> tuple[float, float
     kf.R = np.eye(k) * R
     z = (H @ kf.x).ravel() + y
     P_save, x_save = kf.P.copy(), kf.x.copy()
-    t_fp = []
-    for _ in range(reps):
-        kf.P[:], kf.x[:] = P_save, x_save
-        t0 = time.perf_counter()
-        kf.predict()
-        kf.update(z.reshape(k, 1), lambda x: H, lambda x: H @ x)
-        t_fp.append(time.perf_counter() - t0)
     ekf = slam.ekf
     P0, x0 = ekf.P.copy(), ekf.x.copy()
-    t_ours, t_update = [], []
+    # interleaved, one repetition of each in turn: a load that changes during the run
+    # slows both alike; process CPU time, so a preempted repetition does not count
+    clock = time.process_time
+    t_fp, t_ours, t_update = [], [], []
     for _ in range(reps):
+        kf.P[:], kf.x[:] = P_save, x_save
+        t0 = clock()
+        kf.predict()
+        kf.update(z.reshape(k, 1), lambda x: H, lambda x: H @ x)
+        t_fp.append(clock() - t0)
         ekf.P[:], ekf.x[:] = P0, x0
-        t0 = time.perf_counter()
+        t0 = clock()
         ekf.predict(0.02, 0.025, slam.config.wheelbase_m, (1e-4, 1e-4), (1e-3, 1e-3, 1e-4))
-        t1 = time.perf_counter()
+        t1 = clock()
         ekf.update(y, Hp, Hc, slots, R)
-        t2 = time.perf_counter()
+        t2 = clock()
         t_ours.append(t2 - t0)
         t_update.append(t2 - t1)
     ekf.P[:], ekf.x[:] = P0, x0
@@ -132,23 +138,26 @@ def _capture_rows(slam: PolySlam, world: World) -> tuple:
 
 def run_core_bench(steps: int = 2000, reps: int = 300, memory_steps: int = 10_000,
                    progress: Callable[[str], None] | None = None) -> dict:
-    result: dict = {"core": {}}
+    result: dict = {"core": {}, "load_average_1min": [os.getloadavg()[0]]}
     for n in SIZES:
         if progress:
             progress(f"{n} landmarks")
         world, slam = bench_scene(n)
         _drive(world, slam, 50, seed=1)  # warm-up
         timed = _drive(world, slam, steps, seed=2)
-        step_s = np.array([t for t, _ in timed])
-        update_s = np.array([rep.update_s for _, rep in timed])
-        predict_s = np.array([rep.predict_s for _, rep in timed])
-        extraction_s = np.array([rep.extraction_s for _, rep in timed])
-        updates = np.array([rep.updates for _, rep in timed])
+        step_s = np.array([t for t, _, _ in timed])
+        step_cpu_s = np.array([c for _, c, _ in timed])
+        update_s = np.array([rep.update_s for _, _, rep in timed])
+        predict_s = np.array([rep.predict_s for _, _, rep in timed])
+        extraction_s = np.array([rep.extraction_s for _, _, rep in timed])
+        updates = np.array([rep.updates for _, _, rep in timed])
         t_fp, t_ours, t_upd = _filterpy_pair(slam, _capture_rows(slam, world), reps)
         result["core"][str(n)] = {
             "landmarks": slam.landmarks.count,
             "step_ms_median": float(np.median(step_s) * 1e3),
             "step_ms_p99": float(np.percentile(step_s, 99) * 1e3),
+            "step_cpu_ms_median": float(np.median(step_cpu_s) * 1e3),
+            "step_cpu_ms_p99": float(np.percentile(step_cpu_s, 99) * 1e3),
             "predict_ms_median": float(np.median(predict_s) * 1e3),
             "association_update_ms_median": float(np.median(update_s) * 1e3),
             "update_ms_median": t_upd * 1e3,
@@ -174,28 +183,34 @@ def run_core_bench(steps: int = 2000, reps: int = 300, memory_steps: int = 10_00
     result["tracemalloc_growth_bytes"] = int(samples[-1] - samples[1]) if len(samples) > 2 else 0
     result["tracemalloc_samples_bytes"] = [int(s) for s in samples]
     result["memory_steps"] = memory_steps
-    result["growth_64_to_128"] = (result["core"]["128"]["step_ms_median"]
-                                  / result["core"]["64"]["step_ms_median"])
+    result["growth_64_to_128"] = (result["core"]["128"]["step_cpu_ms_median"]
+                                  / result["core"]["64"]["step_cpu_ms_median"])
+    result["load_average_1min"].append(os.getloadavg()[0])
     return result
 
 
 def format_core_bench(result: dict) -> str:
-    lines = [f"{'landmarks':>9} {'step med':>9} {'step p99':>9} {'predict':>8} {'assoc+upd':>9} "
-             f"{'extract':>8} {'upd/step':>8} {'update':>8} {'pred+upd':>9} {'filterpy':>9} "
-             f"{'ratio':>6}",
-             f"{'':9} {'[ms]':>9} {'[ms]':>9} {'[ms]':>8} {'[ms]':>9} {'[ms]':>8} {'':>8} "
-             f"{'[ms]':>8} {'[ms]':>9} {'[ms]':>9}"]
+    lines = [f"{'landmarks':>9} {'step CPU':>9} {'CPU p99':>8} {'step med':>9} {'step p99':>9} "
+             f"{'predict':>8} {'assoc+upd':>9} {'extract':>8} {'upd/step':>8} {'update':>8} "
+             f"{'pred+upd':>9} {'filterpy':>9} {'ratio':>6}",
+             f"{'':9} {'[ms]':>9} {'[ms]':>8} {'[ms]':>9} {'[ms]':>9} {'[ms]':>8} {'[ms]':>9} "
+             f"{'[ms]':>8} {'':>8} {'[ms]':>8} {'[ms]':>9} {'[ms]':>9}"]
     for n, r in result["core"].items():
-        lines.append(f"{n:>9} {r['step_ms_median']:9.3f} {r['step_ms_p99']:9.3f} "
+        lines.append(f"{n:>9} {r['step_cpu_ms_median']:9.3f} {r['step_cpu_ms_p99']:8.3f} "
+                     f"{r['step_ms_median']:9.3f} {r['step_ms_p99']:9.3f} "
                      f"{r['predict_ms_median']:8.3f} {r['association_update_ms_median']:9.3f} "
                      f"{r['extraction_ms_median']:8.3f} {r['updates_per_step_mean']:8.2f} "
                      f"{r['update_ms_median']:8.3f} {r['filter_math_ms_median']:9.3f} "
                      f"{r['filterpy_ms_median']:9.3f} {r['filterpy_ratio']:6.1f}")
     lines.append("step = predict + association (ray intersections, H rows) + EKF update + "
-                 "extraction.  'update', 'pred+upd': the EKF math alone; filterpy: its "
+                 "extraction; 'step CPU': process CPU time, the other step columns wall time.  "
+                 "'update', 'pred+upd': the EKF math alone (CPU); filterpy: its "
                  "ExtendedKalmanFilter doing the same predict + update (same state, Jacobians, "
-                 "rows; dense as its docs write it); ratio = filterpy / pred+upd.")
+                 "rows; dense as its docs write it), interleaved with ours; "
+                 "ratio = filterpy / pred+upd.")
+    lines.append(f"load average {result['load_average_1min'][0]:.1f} at the start, "
+                 f"{result['load_average_1min'][1]:.1f} at the end (1 min)")
     lines.append(f"step time 64 -> 128 landmarks: x{result['growth_64_to_128']:.2f}")
     lines.append(f"tracemalloc: {result['tracemalloc_growth_bytes']:+d} bytes over "
-                 f"{result['memory_steps']} steps (after the first 1000)")
+                 f"{result['memory_steps']} filter steps (after the first 1000)")
     return "\n".join(lines)

@@ -102,7 +102,7 @@ class PolyEKF:
         q01 = g00 * vl * g10 + g01 * vr * g11
         q02 = -g00 * vl * g2 + g01 * vr * g2
         q12 = -g10 * vl * g2 + g11 * vr * g2
-        self.Q[:, :] = ((q00, q01, q02), (q01, q11, q12), (q02, q12, q22))
+        self.Q.flat = (q00, q01, q02, q01, q11, q12, q02, q12, q22)
         P = self.P
         # P_xx <- F P_xx F^T + Q, F = I + (f02, f12, 0) as the theta column
         (p00, p01, p02), (_, p11, p12), (_, _, p22) = P[:3, :3].tolist()
@@ -124,12 +124,17 @@ class PolyEKF:
         """Batched EKF update with k sparse rows.
 
         Row i of H has ``H_pose[i]`` (3,) on the pose and ``H_c0[i]`` on ``c0`` of landmark
-        ``slots[i]``; everything else is zero.  Only the gathered columns of P are used:
+        ``slots[i]``; everything else is zero.  Only the gathered rows of P are used (P is
+        symmetric, and rows are contiguous where columns are strided):
 
-            S = H P H^T + R                      (k, k)
-            K = P H^T S^-1                       (N, k)
+            H P = H_pose P[:3] + H_c0 P[c0 rows]      (k, N)
+            S = (H P) H^T + R                         (k, k)
+            K^T = S^-1 (H P)                          (k, N)
             x <- x + K y
-            P <- P - K (P H^T)^T                 (in place, into preallocated scratch)
+            P <- P - (H P)^T K^T                      (in place, into preallocated scratch)
+
+        S^-1 is formed once (k <= a handful of rows, S positive definite): one small
+        inverse instead of two ``solve`` calls, whose per-call cost exceeds the arithmetic.
 
         Parameters
         ----------
@@ -148,14 +153,13 @@ class PolyEKF:
         self.last_nis, self.last_dof = 0.0, 0
         if k == 0:
             return np.zeros(0, bool)
-        P = self.P
-        cols = 3 + np.asarray(slots)
-        # P H^T (N, k): the pose columns times H_pose^T plus each row's c0 column
-        PHt = P[:, :3] @ H_pose.T
-        PHt += P[:, cols] * H_c0
-        # S = H P H^T + R  (k, k)
-        S = H_pose @ PHt[:3]
-        S += H_c0[:, None] * PHt[cols]
+        n = self.dim
+        P = self._P_buf[: n * n].reshape(n, n)
+        cols = np.add(slots, 3)
+        HP = H_pose @ P[:3]
+        HP += H_c0[:, None] * P[cols]
+        S = HP[:, :3] @ H_pose.T
+        S += HP[:, cols] * H_c0
         S.ravel()[:: k + 1] += R
         # innovation gate: y_i^2 / S_ii <= chi2 (S of a subset of rows is a sub-block)
         accepted = innovations * innovations <= gate_chi2 * S.diagonal()
@@ -163,20 +167,20 @@ class PolyEKF:
         if n_accepted < k:
             if not n_accepted:
                 return accepted
-            PHt, S, innovations = PHt[:, accepted], S[np.ix_(accepted, accepted)], \
+            HP, S, innovations = HP[accepted], S[np.ix_(accepted, accepted)], \
                 innovations[accepted]
-        # K = P H^T S^-1  (S is k x k, k <= number of sensors)
-        K = np.linalg.solve(S, PHt.T).T
-        self.last_nis = float(innovations @ np.linalg.solve(S, innovations))
+        S_inv = np.linalg.inv(S)
+        KT = S_inv @ HP
+        S_inv_y = S_inv @ innovations
+        self.last_nis = float(innovations @ S_inv_y)
         self.last_dof = len(innovations)
-        x = self.x
-        x += K @ innovations
-        self._x_buf[2] = wrap_angle(self._x_buf[2])
-        # P <- P - K (P H^T)^T, the product into preallocated storage
-        n = self.dim
-        KPHt = self._PP_buf[: n * n].reshape(n, n)
-        np.matmul(K, PHt.T, out=KPHt)
-        P -= KPHt
+        x = self._x_buf[:n]
+        x += S_inv_y @ HP
+        x[2] = wrap_angle(float(x[2]))
+        # P <- P - (H P)^T K^T, the product into preallocated storage
+        scratch = self._PP_buf[: n * n].reshape(n, n)
+        np.matmul(HP.T, KT, out=scratch)
+        P -= scratch
         return accepted
 
     def update_sequential(self, innovations: np.ndarray, H_pose: np.ndarray,

@@ -87,31 +87,42 @@ class LandmarkStore:
         outside: the distance to the nearer endpoint Q_m / Q_M.
         """
         n = self.count
+        k = len(points)
         if n == 0:
-            return np.empty((len(points), 0))
+            return np.empty((k, 0))
         x2_variate = self.axis[:n] != 0
         U = np.where(x2_variate, points[:, 1:2], points[:, 0:1])   # (k, n)
         V = np.where(x2_variate, points[:, 0:1], points[:, 1:2])
         xi_ref, c0 = self.xi_ref[:n], c0[:n]
-        coef = self.shape[:n].T.copy()                             # (m, n) b_m .. b_1
-        W = U - xi_ref
-        residual = horner(coef, W)                                # p(u) - c0
-        residual += c0
+        coef = self.shape[:n].T                                    # (m, n) b_m .. b_1
+        domain = self.domain[:n].T                                 # (2, n) lo, hi
+        # the points and both ends in one Horner pass (few large numpy calls, not many
+        # small ones: at a handful of points the per-call cost dominates)
+        W = np.empty((k + 2, n))
+        np.subtract(U, xi_ref, out=W[:k])
+        np.subtract(domain, xi_ref, out=W[k:])
+        values = horner(coef, W)                                   # p(u) - c0
+        values += c0
+        residual = values[:k]
         residual -= V
-        slope = horner(coef[:-1] * self._derivative_factors, W)
+        slope = horner(coef[:-1] * self._derivative_factors, W[:k])
         slope += coef[-1]                                          # p'(u)
         slope *= slope
         slope += 1.0
         np.sqrt(slope, out=slope)
         np.abs(residual, out=residual)
         residual /= slope                                          # the error inside
-        domain = self.domain[:n].T                                 # (2, n) lo, hi
-        ends_v = horner(coef, domain - xi_ref)
-        ends_v += c0
-        d_ends = np.hypot(U - domain[0], V - ends_v[0])
-        np.minimum(d_ends, np.hypot(U - domain[1], V - ends_v[1]), out=d_ends)
+        # outside: distance to the nearer end, both ends at once (k, 2, n); squared
+        # distances and one sqrt of the nearer (np.hypot costs more than all of this)
+        d2 = U[:, None, :] - domain
+        d2 *= d2
+        dv = V[:, None, :] - values[k:]
+        dv *= dv
+        d2 += dv
+        d_end = np.minimum(d2[:, 0], d2[:, 1])
+        np.sqrt(d_end, out=d_end)
         inside = (U >= domain[0]) & (U <= domain[1])
-        return np.where(inside, residual, d_ends)
+        return np.where(inside, residual, d_end)
 
     def bounding_boxes(self, c0: np.ndarray, samples: int = 5) -> np.ndarray:
         """Approximate (n, 4) boxes [x1_min, x2_min, x1_max, x2_max] from a few samples."""

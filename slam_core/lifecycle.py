@@ -34,8 +34,9 @@ def record_support(store: LandmarkStore, slots: np.ndarray, step: int,
     """Count ``step`` once for every landmark among ``slots`` (applied update rows)."""
     if not len(slots):
         return
-    s = np.unique(slots)
-    fresh = s[store.last_support_step[s] != step]
+    # a slot may appear twice: fancy-indexed ``+= 1`` adds once per distinct slot, so no
+    # np.unique (which also imports numpy.ma into the daemon: 1.5 MiB)
+    fresh = slots[store.last_support_step[slots] != step]
     store.support[fresh] += 1
     store.last_support_step[fresh] = step
     store.confirmed[fresh] |= store.support[fresh] >= min_support
