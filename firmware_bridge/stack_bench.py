@@ -134,36 +134,59 @@ def _first_step_unix(steplog: Path) -> float | None:
     return None
 
 
+#: Starts a command from a small process and reports its rusage.  Linux carries the memory
+#: high-water mark of the image a process had before ``exec`` into its ``ru_maxrss``, so a
+#: daemon started straight from this benchmark (tens of MiB of numpy, the emulator's
+#: modules) would report at least the benchmark's size.  The launcher (``python -S``, a few
+#: MiB) forks and execs the daemon; its ``wait4`` sees the daemon's own maximum.
+_LAUNCHER = """
+import json, os, sys, time
+out, cmd = sys.argv[1], sys.argv[2:]
+started = time.time()
+pid = os.fork()
+if pid == 0:
+    os.dup2(os.open(os.devnull, os.O_WRONLY), 1)
+    os.execv(cmd[0], cmd)
+print(pid, repr(started), flush=True)
+_, status, ru = os.wait4(pid, 0)
+with open(out, "w") as f:
+    json.dump({"exit": os.waitstatus_to_exitcode(status), "maxrss_kib": ru.ru_maxrss,
+               "cpu_s": ru.ru_utime + ru.ru_stime}, f)
+"""
+
+
 def _daemon_process(doc: dict[str, Any], workdir: Path, env: dict[str, str], steps: int
                     ) -> dict[str, Any]:
     """``polyslam run`` on ``doc`` for ``steps`` steps in its own process: maximum RSS, start
     to first step (wall, and the process CPU time by then), CPU per step."""
-    config = workdir / f"{doc['robot_id']}.toml"
+    name = doc["robot_id"] + "-" + Path(doc["state"]["dir"]).name
+    config = workdir / f"{name}.toml"
     config.write_text(_toml(doc))
     steplog = Path(doc["state"]["dir"]) / "steps.log"
-    cmd = [sys.executable, "-m", "firmware_bridge.cli", "run", "--config", str(config),
-           "--max-steps", str(steps)]
-    with open(workdir / f"{doc['robot_id']}.err", "w") as err:
-        started = time.time()
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, env=env)
+    usage_file = workdir / f"{name}.rusage.json"
+    cmd = [sys.executable, "-S", "-c", _LAUNCHER, str(usage_file), sys.executable, "-m",
+           "firmware_bridge.cli", "run", "--config", str(config), "--max-steps", str(steps)]
+    err_path = workdir / f"{name}.err"
+    with open(err_path, "w") as err:
+        launcher = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, env=env, text=True)
+    assert launcher.stdout is not None
+    pid_text, started_text = launcher.stdout.readline().split()
+    pid, started = int(pid_text), float(started_text)
     first_unix = first_cpu = None
-    while proc.poll() is None and first_unix is None:
+    while launcher.poll() is None and first_unix is None:
         first_unix = _first_step_unix(steplog)
         if first_unix is None:
             time.sleep(0.002)
         else:
-            first_cpu = _process_cpu_s(proc.pid)
-    try:
-        _, status, usage = os.wait4(proc.pid, 0)
-    except ChildProcessError:  # reaped by poll() already: no rusage of its own
-        status, usage = proc.returncode, None
+            first_cpu = _process_cpu_s(pid)
+    launcher.wait()
     if first_unix is None:
         first_unix = _first_step_unix(steplog)
-    if status != 0 or first_unix is None:
-        raise RuntimeError(f"polyslam run failed ({status}): "
-                           f"{(workdir / (doc['robot_id'] + '.err')).read_text()[-2000:]}")
-    cpu_s = usage.ru_utime + usage.ru_stime if usage else float("nan")
-    rss_kib = usage.ru_maxrss if usage else 0  # Linux: KiB
+    usage = json.loads(usage_file.read_text()) if usage_file.exists() else {"exit": -1}
+    if launcher.returncode != 0 or usage["exit"] != 0 or first_unix is None:
+        raise RuntimeError(f"polyslam run failed ({usage['exit']}): "
+                           f"{err_path.read_text()[-2000:]}")
+    cpu_s, rss_kib = usage["cpu_s"], usage["maxrss_kib"]  # Linux: KiB
     return {"max_rss_mib": rss_kib / 1024, "max_rss_mb": rss_kib * 1024 / 1e6,
             "start_to_first_step_s": first_unix - started,
             "cpu_to_first_step_s": first_cpu, "cpu_s": cpu_s, "steps": steps,
@@ -390,3 +413,110 @@ if __name__ == "__main__":
     with contextlib.suppress(KeyboardInterrupt):
         print(format_stack_bench(run_stack_bench(
             progress=lambda msg: print(f"bench: {msg} ...", file=sys.stderr))))
+
+
+def run_loop_memory_bench(steps: int = 10_000, *, world: str = "paper-ideal", robot: str = "r1",
+                          seed: int = 1, sample_every: int = 1000, warmup_steps: int = 1000,
+                          progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """tracemalloc over ``steps`` steps of the whole daemon loop (issue 16).
+
+    The daemon runs in this process against the in-process emulator (``k3emu://``) on a
+    virtual clock: no sleeps, no pty, the period is 1 s of emulated time and a step costs
+    only its CPU.  The robot explores (the map keeps changing); snapshots, the step log and
+    status.json are written every period as on the robot.  The emulator's own command log
+    is emptied every step (it is the emulator's memory, not the daemon's).
+
+    Returns ``samples`` (step, traced bytes, peak traced bytes) every ``sample_every`` steps,
+    ``growth_bytes`` (traced memory at the end minus at ``warmup_steps``, sampled at the
+    same point of a period), ``growth_per_1000_steps_bytes``, the largest ``top_growth``
+    (file:line, bytes) between those two points, the CPU time, and the map size.
+    """
+    import tracemalloc
+
+    import serial
+
+    from drivers.khepera3 import Khepera3, LinkSettings
+    from firmware_bridge.daemon.config import config_from_document
+    from firmware_bridge.daemon.link import RobotLink
+    from firmware_bridge.daemon.loop import Daemon, StepTiming
+    from firmware_bridge.daemon.notify import SystemdNotifier
+    from mock_hw.urlhandler import register_url_handler
+
+    if steps <= warmup_steps:
+        raise ValueError(f"steps ({steps}) must exceed warmup_steps ({warmup_steps})")
+    register_url_handler()
+    samples: list[tuple[int, int, int]] = []
+    snapshots: dict[str, Any] = {}
+    with tempfile.TemporaryDirectory(prefix="polyslam-loop-memory-") as tmp:
+        cfg = config_from_document({
+            "robot_id": robot, "serial": {"url": "k3emu://unused", "timeout_s": 0.2},
+            "loop": {"period_s": 1.0, "reconnect_interval_s": 1.0, "max_steps": steps},
+            "motion": {"plan": "explore"},
+            "state": {"dir": str(Path(tmp) / "state"), "snapshot_every": 10},
+            "slam": {"metres_per_count": 3.068e-5}}, base_dir=Path(tmp))
+        port = serial.serial_for_url(
+            f"k3emu://{world}?robot={robot}&clock=virtual&pace=0&seed={seed}",
+            baudrate=115200, timeout=cfg.serial.timeout_s)
+        settings = LinkSettings(timeout_s=cfg.serial.timeout_s, retries=cfg.serial.retries)
+        link = RobotLink(cfg.serial, cfg.sensors, clock=port.clock.monotonic,
+                         open_driver=lambda: Khepera3(port, settings))
+        emulator_log = port.emulator.log
+
+        def on_step(timing: StepTiming) -> None:
+            emulator_log.clear()
+            if timing.step % sample_every == 0 or timing.step in (1, warmup_steps):
+                current, peak = tracemalloc.get_traced_memory()
+                samples.append((timing.step, current, peak))
+                if progress and timing.step % sample_every == 0:
+                    progress(f"step {timing.step}: {current / 1e3:.1f} kB traced")
+            if timing.step in (warmup_steps, steps):
+                snapshots[str(timing.step)] = tracemalloc.take_snapshot()
+
+        daemon = Daemon(cfg, clock=port.clock, link=link, notifier=SystemdNotifier({}),
+                        on_step=on_step)
+        tracemalloc.start()
+        cpu0 = time.process_time()
+        try:
+            daemon.run()
+        finally:
+            cpu_s = time.process_time() - cpu0
+            tracemalloc.stop()
+    at = {step: current for step, current, _ in samples}
+    growth = at[steps] - at[warmup_steps] if steps in at and warmup_steps in at else None
+    half = warmup_steps + sample_every * ((steps - warmup_steps) // (2 * sample_every))
+    growth_second_half = at[steps] - at[half] if steps in at and half in at else None
+    top: list[tuple[str, int]] = []
+    if len(snapshots) == 2:
+        stats = snapshots[str(steps)].compare_to(snapshots[str(warmup_steps)], "lineno")
+        top = [(f"{s.traceback[0].filename}:{s.traceback[0].lineno}", s.size_diff)
+               for s in stats[:8] if s.size_diff]
+    return {"steps": daemon.slam.step_count, "world": world, "robot": robot, "seed": seed,
+            "warmup_steps": warmup_steps, "samples": samples, "growth_bytes": growth,
+            "growth_per_1000_steps_bytes": None if growth is None
+            else 1000 * growth / (steps - warmup_steps),
+            "growth_second_half_bytes": growth_second_half, "second_half_from_step": half,
+            "top_growth": top, "cpu_s": cpu_s, "landmarks": daemon.slam.landmarks.count,
+            "load_average_1min": os.getloadavg()[0]}
+
+
+def format_loop_memory_bench(result: dict[str, Any]) -> str:
+    lines = [f"tracemalloc over {result['steps']} daemon loop steps (in process, k3emu://"
+             f"{result['world']} robot {result['robot']}, virtual clock, explore plan; "
+             f"{result['cpu_s']:.1f} s CPU under tracemalloc, load average "
+             f"{result['load_average_1min']:.1f}); map {result['landmarks']} landmarks"]
+    lines.append("step      traced kB   peak kB")
+    for step, current, peak in result["samples"]:
+        lines.append(f"{step:>6} {current / 1e3:12.1f} {peak / 1e3:9.1f}")
+    g = result["growth_bytes"]
+    if g is not None:
+        lines.append(f"growth from step {result['warmup_steps']} to {result['steps']}: {g:+d} "
+                     f"bytes ({result['growth_per_1000_steps_bytes']:+.0f} bytes per 1000 steps)")
+    g2 = result["growth_second_half_bytes"]
+    if g2 is not None:
+        lines.append(f"growth from step {result['second_half_from_step']} to {result['steps']}: "
+                     f"{g2:+d} bytes")
+    lines.append("largest growth by allocating line (free lists attribute reused blocks to "
+                 "their first allocation):")
+    for where, size in result["top_growth"]:
+        lines.append(f"  {size:+9d} B  {where}")
+    return "\n".join(lines)

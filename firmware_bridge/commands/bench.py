@@ -20,13 +20,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "bench",
         help="benchmarks: filter step (--core, default), serial link (--serial), onboard "
-             "loop (--stack), team link (--team); combinable",
+             "loop (--stack), loop memory (--loop-memory), team link (--team); combinable",
         description="Benchmarks.  --core: one filter step (predict + 5 range updates + "
                     "extraction) at 16, 64 and 128 landmarks, beside filterpy's "
                     "ExtendedKalmanFilter doing the same predict and update, and tracemalloc "
                     "over 10 000 steps.  --serial: command round trips to the emulated "
                     "Khepera III over a pseudo-terminal.  --stack: the onboard loop against "
-                    "the emulated robot.  --team: team-traffic latency over Zenoh on loopback.  "
+                    "the emulated robot.  --loop-memory: tracemalloc over 10 000 daemon loop steps "
+                    "(in process, virtual clock).  --team: team-traffic latency over Zenoh on loopback.  "
                     "The modes combine (--serial --stack runs both); none given means --core.",
     )
     p.add_argument("--core", action="store_true", help="filter-step benchmark (default)")
@@ -34,6 +35,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="serial-link benchmark: round trips to `polyslam mock-serial` over a pty")
     p.add_argument("--stack", action="store_true",
                    help="full-stack benchmark: daemon loop against the emulated robot")
+    p.add_argument("--loop-memory", type=positive_int, nargs="?", const=10_000, metavar="STEPS",
+                   help="tracemalloc over STEPS (default 10000) steps of the whole daemon loop, "
+                        "in process against the emulator on a virtual clock")
     p.add_argument("--team", action="store_true",
                    help="team-link benchmark: Hello and MapDelta round trips between two "
                         "Zenoh peers on loopback")
@@ -63,7 +67,8 @@ def run(args: argparse.Namespace) -> int:
                                 "processor": platform.processor() or platform.machine(),
                                 "python": platform.python_version()}}
     out = report_stream(args.json)
-    core_mode = args.core or not (args.serial or args.stack or args.team or args.team_scale)
+    core_mode = args.core or not (args.serial or args.stack or args.team or args.team_scale
+                                  or args.loop_memory)
     if core_mode and not _has_filterpy():
         raise UsageError("bench --core compares against filterpy, which is not installed: "
                          "pip install 'polyslam[test]' (or pip install filterpy)")
@@ -86,6 +91,15 @@ def run(args: argparse.Namespace) -> int:
         stack = run_stack_bench()
         result["stack"] = stack
         print(format_stack_bench(stack), file=out)
+    if args.loop_memory:
+        from firmware_bridge.stack_bench import format_loop_memory_bench, run_loop_memory_bench
+
+        memory = run_loop_memory_bench(
+            args.loop_memory, warmup_steps=min(1000, args.loop_memory // 10),
+            sample_every=max(1, args.loop_memory // 10),
+            progress=lambda msg: print(f"bench: {msg}", file=sys.stderr))
+        result["loop_memory"] = memory
+        print(format_loop_memory_bench(memory), file=out)
     if args.team:
         from firmware_bridge.teamlink.bench import format_team_link_bench, run_team_link_bench
 
