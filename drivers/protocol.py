@@ -37,6 +37,7 @@ N_IR_RANGE = 9
 _PREFIX = {8: "", 16: "d", 32: "l"}
 _RANGE = {8: (0, 255), 16: (-(2**15), 2**15 - 1), 32: (-(2**31), 2**31 - 1)}
 _FIELD = re.compile(rb"-?[0-9]{1,10}")
+_FIELDS = re.compile(rb"(?:,-?[0-9]{1,10})*")
 _ARG = re.compile(rb"([dl]?)(-?[0-9]{1,10})")
 
 
@@ -281,9 +282,12 @@ def split_reply(line: bytes, letter: str) -> tuple[bytes, ...]:
     if parts[0] != letter.lower().encode("ascii"):
         raise KheperaProtocolError(f"reply to {letter} must start with {letter.lower()!r}: {line!r}")
     fields = tuple(parts[1:])
-    for field in fields:
-        if _FIELD.fullmatch(field) is None:
-            raise KheperaProtocolError(f"bad field {field!r} in reply to {letter}: {line!r}")
+    # one match for the whole line (a reply is read every few ms); per field only to say
+    # which one is bad
+    if _FIELDS.fullmatch(line, len(parts[0])) is None:
+        for field in fields:
+            if _FIELD.fullmatch(field) is None:
+                raise KheperaProtocolError(f"bad field {field!r} in reply to {letter}: {line!r}")
     allowed = COMMANDS[letter].reply_fields
     if len(fields) not in allowed:
         raise KheperaProtocolError(
@@ -293,11 +297,16 @@ def split_reply(line: bytes, letter: str) -> tuple[bytes, ...]:
 
 
 def _ints(fields: Sequence[bytes], lo: int, hi: int, line: bytes) -> tuple[int, ...]:
-    values = tuple(int(f) for f in fields)
-    for v in values:
-        if not lo <= v <= hi:
-            raise KheperaProtocolError(f"value {v} outside [{lo}, {hi}] in {line!r}")
+    values = tuple(map(int, fields))
+    _in_range(values, lo, hi, line)
     return values
+
+
+def _in_range(values: Sequence[int], lo: int, hi: int, line: bytes) -> None:
+    """Raise naming the first of ``values`` outside [lo, hi], if any."""
+    if values and (min(values) < lo or max(values) > hi):
+        bad = next(v for v in values if not lo <= v <= hi)
+        raise KheperaProtocolError(f"value {bad} outside [{lo}, {hi}] in {line!r}")
 
 
 _U16 = (0, 0xFFFF)
@@ -331,15 +340,18 @@ def parse_speeds(line: bytes, units: UnitFactors) -> WheelSpeeds:
 
 def parse_ultrasound(line: bytes, sensor: int) -> UltrasoundReading:
     """``g,<n>,(<dist_cm>,<ampl>,<time>)x5,<noise>``; only the first ``n`` slots are echoes."""
-    fields = split_reply(line, "G")
-    (count,) = _ints(fields[:1], 0, N_ULTRASOUND, line)
+    values = list(map(int, split_reply(line, "G")))  # all -?digits: int() cannot fail
+    count = values[0]
+    _in_range(values[:1], 0, N_ULTRASOUND, line)
     echoes = []
     for i in range(count):
-        dist_cm, ampl = _ints(fields[1 + 3 * i: 3 + 3 * i], *_U16, line)
-        (stamp,) = _ints(fields[3 + 3 * i: 4 + 3 * i], *_I32, line)
+        dist_cm, ampl, stamp = values[1 + 3 * i: 4 + 3 * i]
+        _in_range((dist_cm, ampl), *_U16, line)
+        _in_range((stamp,), *_I32, line)
         echoes.append(Echo(dist_cm / 100.0, ampl, stamp))
-    _ints(fields[1 + 3 * count: -1], *_I32, line)  # unused slots must still be numbers in range
-    (noise,) = _ints(fields[-1:], *_U16, line)
+    _in_range(values[1 + 3 * count: -1], *_I32, line)  # unused slots: numbers in range too
+    noise = values[-1]
+    _in_range((noise,), *_U16, line)
     return UltrasoundReading(sensor, tuple(echoes), noise)
 
 

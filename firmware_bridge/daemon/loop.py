@@ -30,13 +30,14 @@ exception inside a filter step), the ``end`` record, the final status.
 
 from __future__ import annotations
 
+import bisect
 import logging
 import math
 import os
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -105,20 +106,27 @@ class DaemonCounters:
 
 
 class RollingStats:
-    """Median, 99th percentile and maximum of the last ``size`` values."""
+    """Median, 99th percentile and maximum of the last ``size`` values.
+
+    The window is also kept sorted (one bisect per value in and out), so the summary that
+    status.json asks for every period needs no sort of the whole window."""
 
     def __init__(self, size: int = TIMING_WINDOW) -> None:
         self.values: deque[float] = deque(maxlen=size)
+        self._ordered: list[float] = []
 
     def add(self, value: float) -> None:
+        if len(self.values) == self.values.maxlen:
+            del self._ordered[bisect.bisect_left(self._ordered, self.values[0])]
         self.values.append(value)
+        bisect.insort(self._ordered, value)
 
     def summary(self, scale: float = 1e3) -> dict[str, float] | None:
         """``{"median", "p99", "max"}`` times ``scale`` (percentiles interpolated linearly,
         as numpy's default); ``None`` before the first value."""
         if not self.values:
             return None
-        ordered = sorted(self.values)
+        ordered = self._ordered
 
         def quantile(q: float) -> float:
             pos = q * (len(ordered) - 1)
@@ -497,7 +505,9 @@ class Daemon:
 
     def counter_totals(self) -> dict[str, int]:
         """Counters over every session of this map (as of its last snapshot) plus this one."""
-        current = {**self.link.counters(), **asdict(self.counters)}
+        # vars(), not asdict(): the counters are plain ints, and asdict's deep copy was a
+        # noticeable part of writing status.json every period
+        current = {**self.link.counters(), **vars(self.counters)}
         keys = set(current) | set(self._base_counters)
         return {k: self._base_counters.get(k, 0) + current.get(k, 0) for k in sorted(keys)}
 
