@@ -12,13 +12,18 @@ them; the layout (all integers little-endian)::
 
     offset   size  field
     0        8     magic b"PSLAMSNP"
-    8        4     format version (u32), FORMAT_VERSION
+    8        4     format version (u32), FORMAT_VERSION (1 is still read)
     12       8     body length B (u64)
     20       B     body: u32 header length H, H bytes of UTF-8 JSON header, array data
     20 + B   32    SHA-256 of bytes 0 .. 20 + B
 
 The JSON header is ``{"meta": {...}, "arrays": [{"name", "dtype", "shape", "offset",
-"nbytes"}, ...]}``; offsets count from the start of the array data.  What the filter state
+"nbytes"}, ...]}``; offsets count from the start of the array data.  Version 2 added the
+provenance group (``prov.*``: what the filter holds from which teammate,
+:attr:`PolySlam.provenance` and :attr:`PolySlam.received_ids`), so that a restarted daemon
+does not fuse a teammate's polynomial a second time; a version-1 snapshot has none of it
+(it is restored with empty provenance; :func:`decode` refuses one that holds part of it),
+and :func:`slam_from_plain` takes the group whole or not at all.  What the filter state
 *is* is identified by :func:`state_digest` (SHA-256 over names, dtypes, shapes and bytes of
 the plain arrays) and which filter parameters it belongs to by :func:`config_fingerprint`.
 
@@ -41,6 +46,7 @@ import numpy as np
 from slam_core.config import SlamConfig
 from slam_core.errors import PolyslamError
 from slam_core.slam import PolySlam
+from slam_core.team.wire import id_problem
 
 try:  # the interpreter's built-in SHA-256: hashlib loads OpenSSL, ~3.6 MiB of the daemon's RSS
     from _sha2 import sha256  # Python >= 3.12
@@ -51,10 +57,12 @@ except ImportError:
         from hashlib import sha256
 
 MAGIC = b"PSLAMSNP"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: Container versions :func:`decode` reads: 1 (before provenance) and 2.
+READABLE_VERSIONS = (1, 2)
 _PREFIX = struct.Struct("<8sIQ")
 _DIGEST_BYTES = 32
-_ALLOWED_DTYPES = ("<f8", "<i8", "|i1")
+_ALLOWED_DTYPES = ("<f8", "<i8", "|i1", "|u1")
 
 
 #: Plausibility limits of a restored state: a snapshot that passes its checksum but holds
@@ -63,6 +71,10 @@ MAX_COORDINATE_M = 1e5
 MAX_SHAPE = 1e9
 MAX_VARIANCE_M2 = 1e10
 MAX_STEPS = 1 << 40
+#: At most this many (robot, landmark) provenance pairs per map slot in a snapshot.
+MAX_PROVENANCE_PER_LANDMARK = 256
+#: Landmark ids of the wire (u32).
+MAX_LANDMARK_ID = 1 << 32
 
 
 class SnapshotError(PolyslamError, ValueError):
@@ -74,7 +86,8 @@ def max_snapshot_bytes(config: SlamConfig) -> int:
     before it is read)."""
     dim = 3 + config.max_landmarks
     arrays = 8 * (dim * dim + dim * (8 + config.degree + 3 * (config.eps_bad + 1))
-                  + config.max_clusters * (3 * (config.eps_cluster + 1) + 2))
+                  + config.max_clusters * (3 * (config.eps_cluster + 1) + 2)
+                  + 3 * config.max_landmarks * MAX_PROVENANCE_PER_LANDMARK)
     return 2 * arrays + (1 << 20)  # the JSON header (meta, slam config) well below 1 MB
 
 
@@ -156,7 +169,87 @@ def slam_to_plain(slam: PolySlam) -> dict[str, np.ndarray]:
         "step_count": np.array(slam.step_count, np.int64),
         "map_full_events": np.array(slam.map_full_events, np.int64),
     }
+    plain.update(provenance_to_plain(slam))
     return plain
+
+
+#: The provenance group (format version 2): all of it or, in a version-1 snapshot, none.
+PROVENANCE_KEYS = ("prov.landmark_ids", "prov.robots", "prov.origin_ids", "prov.robot_names",
+                   "prov.received_ids")
+
+
+def provenance_to_plain(slam: PolySlam) -> dict[str, np.ndarray]:
+    """:attr:`PolySlam.provenance` and :attr:`PolySlam.received_ids` as arrays.
+
+    One row per (landmark id, robot, that robot's landmark id) triple, sorted; ``prov.robots``
+    indexes the robot table ``prov.robot_names`` (the sorted robot ids, UTF-8, each ended
+    by a NUL byte, which no robot id holds).
+    """
+    triples = sorted((lid, robot, origin) for lid, pairs in slam.provenance.items()
+                     for robot, origin in pairs)
+    names = sorted({robot for _, robot, _ in triples})
+    index = {name: i for i, name in enumerate(names)}
+    table = b"".join(name.encode() + b"\0" for name in names)
+    return {
+        "prov.landmark_ids": np.array([t[0] for t in triples], np.int64),
+        "prov.robots": np.array([index[t[1]] for t in triples], np.int64),
+        "prov.origin_ids": np.array([t[2] for t in triples], np.int64),
+        "prov.robot_names": np.frombuffer(table, np.uint8).copy(),
+        "prov.received_ids": np.array(sorted(slam.received_ids), np.int64),
+    }
+
+
+def _provenance_from_plain(plain: Mapping[str, np.ndarray], ids: np.ndarray, config: SlamConfig
+                           ) -> tuple[dict[int, frozenset[tuple[str, int]]], set[int]]:
+    """The checked provenance group (:func:`provenance_to_plain`); empty when absent."""
+    present = [key for key in PROVENANCE_KEYS if key in plain]
+    if not present:
+        return {}, set()
+    missing = [key for key in PROVENANCE_KEYS if key not in plain]
+    _check(not missing, missing[0] if missing else "", "missing (the provenance group is "
+           "all or nothing)")
+    arrays = {}
+    for key in PROVENANCE_KEYS:
+        arr = np.asarray(plain[key])
+        dtype = np.dtype("u1" if key == "prov.robot_names" else "<i8")
+        _check(arr.dtype == dtype, key, f"dtype {arr.dtype}, expected {dtype}")
+        _check(arr.ndim == 1, key, f"shape {arr.shape}, expected one dimension")
+        arrays[key] = arr
+    lids, robots, origins = (arrays[k] for k in PROVENANCE_KEYS[:3])
+    k = len(lids)
+    _check(len(robots) == k and len(origins) == k, "prov.robots",
+           "prov.landmark_ids, prov.robots and prov.origin_ids differ in length")
+    _check(k <= MAX_PROVENANCE_PER_LANDMARK * config.max_landmarks, "prov.landmark_ids",
+           f"{k} pairs, more than {MAX_PROVENANCE_PER_LANDMARK} per landmark slot")
+    raw = arrays["prov.robot_names"].tobytes()
+    _check(raw == b"" or raw.endswith(b"\0"), "prov.robot_names", "not NUL-terminated ids")
+    try:
+        names = raw.decode("utf-8").split("\0")[:-1]
+    except UnicodeDecodeError:
+        raise SnapshotError("prov.robot_names: not UTF-8") from None
+    for i, name in enumerate(names):
+        problem = id_problem(name)
+        _check(problem is None, "prov.robot_names", f"robot {i} {problem}")
+    _check(len(set(names)) == len(names), "prov.robot_names", "a robot id repeats")
+    _check(bool(np.all((robots >= 0) & (robots < len(names)))), "prov.robots",
+           f"an index outside the {len(names)} robot ids")
+    _check(len(set(robots.tolist())) == len(names), "prov.robot_names",
+           "a robot id no pair uses")
+    _check(bool(np.all((origins >= 0) & (origins < MAX_LANDMARK_ID))), "prov.origin_ids",
+           "not unsigned 32-bit landmark ids")
+    _check(bool(np.all(np.isin(lids, ids))), "prov.landmark_ids",
+           "an id that is not one of the map's landmarks")
+    triples = set(zip(lids.tolist(), robots.tolist(), origins.tolist(), strict=True))
+    _check(len(triples) == k, "prov.landmark_ids", "a (landmark, robot, origin) triple repeats")
+    received = arrays["prov.received_ids"]
+    _check(len(set(received.tolist())) == len(received)
+           and bool(np.all(np.isin(received, ids))), "prov.received_ids",
+           "not distinct ids of the map's landmarks")
+    provenance: dict[int, set[tuple[str, int]]] = {}
+    for lid, robot, origin in triples:
+        provenance.setdefault(lid, set()).add((names[robot], origin))
+    return ({lid: frozenset(pairs) for lid, pairs in provenance.items()},
+            set(received.tolist()))
 
 
 def _expected_layout(config: SlamConfig, n: int) -> dict[str, tuple[str, tuple[int, ...]]]:
@@ -227,7 +320,7 @@ def slam_from_plain(plain: Mapping[str, np.ndarray], config: SlamConfig) -> Poly
     layout = _expected_layout(config, n)
     plain = _with_lifecycle_defaults(plain, n, config)
     missing = sorted(set(layout) - set(plain))
-    extra = sorted(set(plain) - set(layout))
+    extra = sorted(set(plain) - set(layout) - set(PROVENANCE_KEYS))
     _check(not missing, missing[0] if missing else "", "missing")
     _check(not extra, extra[0] if extra else "", "unexpected key")
     arrays: dict[str, np.ndarray] = {}
@@ -278,6 +371,7 @@ def slam_from_plain(plain: Mapping[str, np.ndarray], config: SlamConfig) -> Poly
            "a landmark created after the snapshot's step")
     ls = arrays["cl.last_step"]
     _check(bool(np.all((ls >= -1) & (ls <= step))), "cl.last_step", "out of range")
+    provenance, received = _provenance_from_plain(plain, ids, config)
 
     slam = PolySlam(config)
     ekf, lm, cl = slam.ekf, slam.landmarks, slam.clusters
@@ -294,6 +388,7 @@ def slam_from_plain(plain: Mapping[str, np.ndarray], config: SlamConfig) -> Poly
     cl.last_step[:] = arrays["cl.last_step"]
     slam.step_count = step
     slam.map_full_events = int(arrays["map_full_events"])
+    slam.provenance, slam.received_ids = provenance, received
     return slam
 
 
@@ -382,9 +477,9 @@ def decode(data: bytes) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     magic, version, body_len = _PREFIX.unpack_from(data)
     if magic != MAGIC:
         raise SnapshotError(f"not a polyslam snapshot (magic {magic!r})")
-    if version != FORMAT_VERSION:
-        raise SnapshotError(f"format version {version}, this polyslam reads version "
-                            f"{FORMAT_VERSION}")
+    if version not in READABLE_VERSIONS:
+        raise SnapshotError(f"format version {version}, this polyslam reads versions "
+                            f"{', '.join(map(str, READABLE_VERSIONS))}")
     expected = _PREFIX.size + body_len + _DIGEST_BYTES
     if len(data) != expected:
         kind = "truncated" if len(data) < expected else "trailing bytes"
@@ -416,6 +511,9 @@ def decode(data: bytes) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
         raise SnapshotError(f"malformed header: {err}") from err
     if not isinstance(meta, dict):
         raise SnapshotError("malformed header: meta is not an object")
+    held = [key for key in PROVENANCE_KEYS if key in arrays]
+    if version == 1 and held:
+        raise SnapshotError(f"{held[0]}: in a version 1 snapshot (provenance is version 2)")
     return arrays, meta
 
 
@@ -448,6 +546,8 @@ def restore(data: bytes, config: SlamConfig) -> tuple[PolySlam, dict[str, Any]]:
     return slam_from_plain(arrays, config), meta
 
 
-__all__ = ["FORMAT_VERSION", "MAGIC", "SnapshotError", "check_meta", "config_fingerprint",
-           "config_from_plain", "config_to_plain", "decode", "encode", "max_snapshot_bytes",
-           "restore", "slam_from_plain", "slam_to_plain", "snapshot_bytes", "state_digest"]
+__all__ = ["FORMAT_VERSION", "MAGIC", "PROVENANCE_KEYS", "READABLE_VERSIONS", "SnapshotError",
+           "check_meta", "config_fingerprint", "config_from_plain", "config_to_plain", "decode",
+           "encode", "max_snapshot_bytes",
+           "provenance_to_plain", "restore", "slam_from_plain", "slam_to_plain", "snapshot_bytes",
+           "state_digest"]

@@ -230,3 +230,132 @@ def test_state_dir_is_locked(tmp_path):
         _store(tmp_path)
     store.close()
     _store(tmp_path).close()  # free again
+
+
+# ---------------------------------------------------------------------- provenance (format 2)
+def _with_provenance(slam: PolySlam) -> PolySlam:
+    """A copy of ``slam`` holding teammates' information on two of its landmarks."""
+    out = snapshot.slam_from_plain(snapshot.slam_to_plain(slam), slam.config)
+    a, b = (int(i) for i in out.landmarks.ids[:2])
+    out.provenance = {a: frozenset({("r2", 4), ("r1", 17)}), b: frozenset({("ρ-2", 0)})}
+    out.received_ids = {b}
+    return out
+
+
+def test_provenance_round_trips_through_the_container(mid_run):
+    slam = _with_provenance(mid_run[0])
+    data, _ = snapshot.snapshot_bytes(slam, {"robot_id": "r3"})
+    restored, _ = snapshot.restore(data, slam.config)
+    assert restored.provenance == slam.provenance and restored.received_ids == {
+        int(slam.landmarks.ids[1])}
+    _state_equal(restored, slam)
+    plain = snapshot.slam_to_plain(slam)
+    assert plain["prov.robot_names"].tobytes() == "r1\0r2\0ρ-2\0".encode()
+
+
+def _as_version_1(data: bytes) -> bytes:
+    """The same container under format version 1 (re-sealed)."""
+    head = data[:8] + struct.pack("<I", 1) + data[12:-32]
+    return head + snapshot.sha256(head).digest()
+
+
+def test_a_version_1_snapshot_restores_with_empty_provenance(mid_run):
+    slam, _ = mid_run
+    plain = {k: v for k, v in snapshot.slam_to_plain(slam).items()
+             if k not in snapshot.PROVENANCE_KEYS}
+    meta = {"robot_id": "r3", "digest": snapshot.state_digest(plain),
+            "fingerprint": snapshot.config_fingerprint(slam.config)}
+    restored, _ = snapshot.restore(_as_version_1(snapshot.encode(plain, meta)), slam.config)
+    assert restored.provenance == {} and restored.received_ids == set()
+    # a version-1 container never held provenance: one that does is refused
+    held = snapshot.slam_to_plain(_with_provenance(slam))
+    with pytest.raises(snapshot.SnapshotError, match="version 1"):
+        snapshot.decode(_as_version_1(snapshot.encode(held, meta)))
+
+
+def test_damaged_provenance_is_refused(mid_run):
+    slam = _with_provenance(mid_run[0])
+    good = snapshot.slam_to_plain(slam)
+    absent_id = int(good["lm.next_id"]) + 5
+    names = good["prov.robot_names"].tobytes()
+
+    def put(key, value):
+        return lambda p: p.update({key: value(p[key])})
+
+    def poke(key, index, value):
+        return lambda p: p[key].__setitem__(index, value)
+
+    def names_to(raw: bytes):
+        return put("prov.robot_names", lambda _: np.frombuffer(raw, np.uint8).copy())
+
+    cases = [  # (what the error says, damage)
+        ("all or nothing", lambda p: p.pop("prov.origin_ids")),
+        ("differ in length", put("prov.robots", lambda a: a[:-1].copy())),
+        ("dtype int8", put("prov.origin_ids", lambda a: a.astype(np.int8))),
+        ("one dimension", put("prov.received_ids", lambda a: a.reshape(1, -1))),
+        ("index outside", poke("prov.robots", 0, 7)),
+        ("unsigned 32-bit", poke("prov.origin_ids", 0, -1)),
+        ("unsigned 32-bit", poke("prov.origin_ids", 0, 1 << 32)),
+        ("not one of the map", poke("prov.landmark_ids", 0, absent_id)),
+        ("triple repeats", lambda p: p.update({k: np.append(p[k], p[k][0])
+                                               for k in snapshot.PROVENANCE_KEYS[:3]})),
+        ("received_ids: not distinct", poke("prov.received_ids", 0, absent_id)),
+        ("received_ids: not distinct", put("prov.received_ids", lambda a: np.repeat(a, 2))),
+        ("NUL-terminated", names_to(names[:-1])),
+        ("not UTF-8", names_to(b"\xff\xfe\0" + names[3:])),
+        ("printable", names_to(b"r\x071\0" + names[3:])),
+        ("1..16 bytes", names_to(b"r" * 17 + b"\0" + names[3:])),
+        ("robot id repeats", names_to(b"r2\0r2\0" + names[6:])),
+        ("no pair uses", names_to(names + b"r9\0")),
+    ]
+    for message, damage in cases:
+        plain = {k: v.copy() for k, v in good.items()}
+        damage(plain)
+        with _case(message), pytest.raises(snapshot.SnapshotError, match=f"prov.*{message}"):
+            snapshot.slam_from_plain(plain, slam.config)
+    assert snapshot.slam_from_plain(good, slam.config).provenance == slam.provenance
+
+
+def _restart(tmp_path, slam: PolySlam, strip_provenance: bool = False) -> PolySlam:
+    """The daemon killed after a snapshot and started again: its state as loaded."""
+    store = _store(tmp_path / ("stripped" if strip_provenance else "full"), cfg=slam.config)
+    if strip_provenance:  # what a daemon restored before provenance was in the snapshot
+        slam = snapshot.slam_from_plain(snapshot.slam_to_plain(slam), slam.config)
+        slam.provenance, slam.received_ids = {}, set()
+    store.save(slam, {"step": slam.step_count})
+    store.close()
+    again = _store(tmp_path / ("stripped" if strip_provenance else "full"), cfg=slam.config)
+    loaded, _ = again.load()
+    again.close()
+    return loaded
+
+
+def test_a_restarted_receiver_does_not_fuse_a_forwarded_polynomial_twice(tmp_path):
+    from test_team_provenance import _send, _team
+
+    from slam_core.team.exchange import PeerLedger
+
+    r1, r2, r3 = _team()
+    _send(r3, "r3", r2, "r2", PeerLedger())
+    _send(r2, "r2", r1, "r1", PeerLedger())  # r1 holds r3's wall through r2
+    r1 = _restart(tmp_path, r1)
+    assert any(pair[0] == "r3" for held in r1.provenance.values() for pair in held)
+    count, state = r1.landmarks.count, r1.ekf.x.copy()
+    report, _ = _send(r3, "r3", r1, "r1", PeerLedger())  # then meets r3 itself
+    assert report.already_held >= 1 and report.merged == 0 and report.created == 0
+    assert r1.landmarks.count == count
+    np.testing.assert_array_equal(r1.ekf.x, state)
+
+
+def test_a_receiver_restarted_without_provenance_would_fuse_it_twice(tmp_path):
+    """Counter-check for the test above: the same restart, provenance lost."""
+    from test_team_provenance import _send, _team
+
+    from slam_core.team.exchange import PeerLedger
+
+    r1, r2, r3 = _team()
+    _send(r3, "r3", r2, "r2", PeerLedger())
+    _send(r2, "r2", r1, "r1", PeerLedger())
+    r1 = _restart(tmp_path, r1, strip_provenance=True)
+    report, _ = _send(r3, "r3", r1, "r1", PeerLedger())
+    assert report.merged >= 1 and report.already_held == 0

@@ -153,7 +153,9 @@ def _uint_problem(value: int, bits: int) -> str | None:
     return f"must be an unsigned {bits}-bit integer, got {value}"
 
 
-def _id_problem(value: str) -> str | None:
+def id_problem(value: str) -> str | None:
+    """Why ``value`` cannot be a robot id on the wire, or None (1..16 bytes of printable
+    UTF-8)."""
     try:
         raw = value.encode("utf-8")
     except UnicodeEncodeError:
@@ -212,7 +214,7 @@ def _integer(owner: object, name: str, value: object, bits: int) -> int:
 def _text(owner: object, name: str, value: object) -> str:
     if not isinstance(value, str):
         raise TypeError(f"{type(owner).__name__}.{name} must be a str, got {value!r}")
-    _raise_if(owner, name, _id_problem(value))
+    _raise_if(owner, name, id_problem(value))
     return value
 
 
@@ -604,7 +606,7 @@ class _Reader:
         except UnicodeDecodeError as err:
             raise WireFormatError(f"{what} is not valid UTF-8 ({err.reason})",
                                   self.pos + err.start) from None
-        problem = _id_problem(value)
+        problem = id_problem(value)
         if problem is not None:
             raise WireFormatError(f"{what} {problem}", self.pos)
         self.pos += size
