@@ -1,24 +1,33 @@
-"""Refine the rendezvous transform by matching the teammate's map against one's own.
+"""Map-to-map alignment: refine the rendezvous transform by lining a teammate's polynomials
+up with one's own where they overlap (not in the paper).
 
 The transform from a mutual detection is only as good as two bearings: with 1 deg bearing
 noise its heading is uncertain by ~1.4 deg, i.e. 5-7 cm at 2-3 m from the rendezvous.
-Where the two maps overlap, the overlap pins the transform down far better.  This module
-computes the maximum a posteriori correction Delta of the transform pose (x, y, theta):
+:func:`align_maps` estimates the correction Delta = (dx, dy, dtheta) of the transform pose
+from the overlaps, two rows per overlapping (received curve, own landmark) pair:
 
-    min  sum_i w_i (n_i^T (q_i(Delta) - p_i))^2 / sigma^2  +  Delta^T Sigma_T^-1 Delta
+* offset: the mean signed distance of the received points from our curve (along its
+  normal), variance = our c0's + the sender's c0's + the residual misfit;
+* angle: the received curve's angle relative to ours (the slope of that distance along
+  the curve), variance = both robots' heading variances (a map's orientation error is the
+  heading error of the robot that drew it) + the misfit's slope noise;
 
-with q_i(Delta) = R(theta + Delta_theta) v_i + t + Delta_t the teammate's chain points v_i
-mapped into our frame, p_i the nearest point of our own map, n_i our curve's normal there
-(point-to-line residuals), w_i a Huber weight, and the detection transform's covariance
-Sigma_T as the prior — so a single straight wall corrects only what it can observe.
+each a linear function of Delta at the current estimate; the maximum a posteriori Delta
+under the detection's covariance (the prior) by Gauss-Newton, re-associating coarse to
+fine.  A robust test refuses it when the maps disagree (chi^2), when it is implausible
+under the detection (Mahalanobis), or when the geometry constrains no direction better
+than the detection; a direction the overlaps do not constrain (the slide along parallel
+walls) keeps the detection's value.
 
-This is an addition to the paper (which transforms with the detection alone); the
-experiment reports both.  The refined pose only *moves* the received map: its covariance
-is left as the detection's (conservative, and no double counting of our own map).
+The receiver's filter (:mod:`slam_core.team.fusion`) uses the refined pose as its
+linearisation point and fuses the same offset and angle rows once, with the detection's
+transform as prior: the alignment's own covariance (``posterior_cov``) is reported, not
+used, so our map is not counted twice.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -36,14 +45,14 @@ class AlignmentReport:
     correction: tuple[float, float, float]
     """Delta = (dx_m, dy_m, dtheta_rad) applied to the transform pose."""
     rms_before_m: float
+    """chi^2 of the rows at the detection's transform (:func:`align_maps`)."""
     rms_after_m: float
+    """chi^2 of the rows at the correction."""
     applied: bool
-
-
-def own_map_points(slam: PolySlam, spacing_m: float = 0.02) -> tuple[np.ndarray, np.ndarray]:
-    """Points along every landmark of ``slam`` and the unit normals there: (N, 2), (N, 2)."""
-    pts, normals, _ = own_map_samples(slam, spacing_m)
-    return pts, normals
+    constrained_dof: int = 0
+    """Directions of the transform the overlaps know at least as well as the detection."""
+    posterior_cov: np.ndarray | None = None
+    """(3, 3) covariance of the transform after the alignment."""
 
 
 def own_map_samples(slam: PolySlam, spacing_m: float = 0.02
@@ -69,74 +78,193 @@ def own_map_samples(slam: PolySlam, spacing_m: float = 0.02
     return np.vstack(pts), np.vstack(normals), np.concatenate(slots)
 
 
-def refine_transform(transform: FrameTransform, chains_l: list[np.ndarray], slam: PolySlam,
-                     sigma_m: float = 0.03, gate_m: float = 0.2, min_matches: int = 20,
-                     max_iterations: int = 15, max_mahalanobis: float = 11.34,
-                     max_rms_ratio: float = 0.8) -> tuple[FrameTransform, AlignmentReport]:
-    """MAP refinement of ``transform`` (T_l0,j0) from overlap of l's chains with j's map.
+@dataclass(frozen=True)
+class OverlapRow:
+    """One received chain running along one of the receiver's landmarks, at a transform."""
 
-    Parameters
-    ----------
-    chains_l : teammate's polylines in its own frame R_l,0, each (K, 2), metres.
-    slam : the receiving robot's filter (its map, in R_j,0).
-    sigma_m : std of one point-to-line residual (map noise).
-    gate_m : matches farther than this (after the current correction) are ignored.
-    max_mahalanobis : the correction must be within this chi^2 (3 dof; 11.34 = 99 %) of the
-        detection's transform, else it is refused.
-    max_rms_ratio : the residual RMS must drop at least to this fraction, else refused.
+    slot: int
+    chain: int
+    length_m: float
+    offset_m: float
+    """Mean signed distance (along the landmark's normal) of the received points."""
+    angle_rad: float
+    """Angle of the received curve relative to the landmark over the overlap (its residual
+    slope along the landmark's tangent)."""
+    jac_offset: np.ndarray
+    """(3,) d offset / d Delta of the transform pose."""
+    jac_angle: np.ndarray
+    """(3,) d angle / d Delta (about (0, 0, 1))."""
+    misfit_var: float
+    """Variance of the residuals about their line, m^2."""
+
+
+def overlap_rows(pose: np.ndarray, pts_l: list[np.ndarray], own: np.ndarray,
+                 normals: np.ndarray, own_slots: np.ndarray, gate_m: float,
+                 min_length_m: float) -> list[OverlapRow]:
+    """Every (received chain, own landmark) pair running within ``gate_m`` of each other
+    for at least ``min_length_m``, with the transform ``pose`` (x, y, theta) of l's frame.
+
+    ``pts_l``: each received chain densified, in l's frame, (K, 2) each; ``own``, ``normals``,
+    ``own_slots``: :func:`own_map_samples`.
     """
-    own, normals = own_map_points(slam)
-    pts_l = _densify(chains_l, 0.05)
-    identity = AlignmentReport(0, 0, (0.0, 0.0, 0.0), float("nan"), float("nan"), False)
-    if len(own) < min_matches or len(pts_l) < min_matches:
-        return transform, identity
-    prior_inv = np.linalg.inv(transform.cov + np.eye(3) * 1e-12)
-    delta = np.zeros(3)
-    x, y, th = (float(v) for v in transform.pose)
-    rms_before = float("nan")
-    matched = 0
-    it = 0
-    for it in range(1, max_iterations + 1):
-        c, s = np.cos(th + delta[2]), np.sin(th + delta[2])
-        rot_v = pts_l @ np.array([[c, -s], [s, c]]).T
-        q = rot_v + (x + delta[0], y + delta[1])
+    x, y, th = (float(v) for v in pose)
+    c, s = np.cos(th), np.sin(th)
+    rot = np.array([[c, -s], [s, c]])
+    rows = []
+    for index, v in enumerate(pts_l):
+        if len(v) < 2:
+            continue
+        rv = v @ rot.T
+        q = rv + (x, y)
         dist, idx = nearest_points(own, q)
-        r = np.einsum("ij,ij->i", normals[idx], q - own[idx])
-        ok = (dist < gate_m) & (np.abs(r) < gate_m)
-        matched = int(np.count_nonzero(ok))
-        if matched < min_matches:
-            return transform, replace(identity, matched=matched)
-        if it == 1:
-            rms_before = float(np.sqrt(np.mean(r[ok] ** 2)))
-        n, r, rv = normals[idx[ok]], r[ok], rot_v[ok]
-        # dq/dDelta = [I | J R v]  ->  A_i = n_i^T [I | J R v_i]
-        A = np.column_stack([n[:, 0], n[:, 1], -n[:, 0] * rv[:, 1] + n[:, 1] * rv[:, 0]])
-        huber = np.minimum(1.0, 2.0 * sigma_m / np.maximum(np.abs(r), 1e-12))
-        W = huber / sigma_m**2
-        H = (A * W[:, None]).T @ A + prior_inv
-        g = (A * W[:, None]).T @ r + prior_inv @ delta
-        step = -np.linalg.solve(H, g)
-        delta += step
-        if np.max(np.abs(step)) < 1e-5:
-            break
-    c, s = np.cos(th + delta[2]), np.sin(th + delta[2])
-    q = pts_l @ np.array([[c, -s], [s, c]]).T + (x + delta[0], y + delta[1])
-    dist, idx = nearest_points(own, q)
-    r = np.einsum("ij,ij->i", normals[idx], q - own[idx])
-    ok = (dist < gate_m) & (np.abs(r) < gate_m)
-    rms_after = float(np.sqrt(np.mean(r[ok] ** 2))) if ok.any() else float("nan")
-    # accept only a correction the detection makes plausible and the maps clearly prefer
-    mahalanobis = float(delta @ prior_inv @ delta)
-    accept = (mahalanobis <= max_mahalanobis and rms_after <= max_rms_ratio * rms_before
-              and int(np.count_nonzero(ok)) >= min_matches)
-    report = AlignmentReport(matched=matched, iterations=it,
-                             correction=(float(delta[0]), float(delta[1]), float(delta[2])),
-                             rms_before_m=rms_before, rms_after_m=rms_after, applied=accept)
+        near = dist < gate_m
+        for slot in np.unique(own_slots[idx[near]]):
+            mine = near & (own_slots[idx] == slot)
+            k = idx[mine]
+            n = normals[k]
+            tangent = np.stack([n[:, 1], -n[:, 0]], 1)
+            along = np.einsum("ij,ij->i", tangent, q[mine])
+            length = float(np.ptp(along)) if len(along) else 0.0
+            if length < min_length_m:
+                continue
+            r = np.einsum("ij,ij->i", n, q[mine] - own[k])
+            # dr/dDelta = n^T [I | J R v]
+            A = np.column_stack([n[:, 0], n[:, 1],
+                                 -n[:, 0] * rv[mine, 1] + n[:, 1] * rv[mine, 0]])
+            w = along - along.mean()
+            ww = float(w @ w)
+            slope = float(w @ r) / ww
+            resid = r - r.mean() - slope * w
+            rows.append(OverlapRow(slot=int(slot), chain=index, length_m=length,
+                                   offset_m=float(r.mean()), angle_rad=float(np.arctan(slope)),
+                                   jac_offset=A.mean(axis=0), jac_angle=(w @ A) / ww,
+                                   misfit_var=float(np.mean(resid**2))))
+    return rows
+
+
+def align_maps(transform: FrameTransform, chains_l: list[np.ndarray], slam: PolySlam,
+               c0_vars_l: list[float], heading_var_l: float,
+               gates_m: tuple[float, ...] = (0.3, 0.2, 0.1), min_length_m: float = 0.3,
+               misfit_floor_m: float = 0.005, angle_floor_rad: float = 0.002,
+               independent_spacing_m: float = 0.1, max_mahalanobis: float = 16.27,
+               row_gate_chi2: float = 9.0, constrained_ratio: float = 1.0,
+               max_iterations: int = 8) -> tuple[FrameTransform, AlignmentReport]:
+    """Map-to-map alignment: the transform correction Delta that lines the received
+    polynomials up with the receiver's own where they overlap.
+
+    Each overlapping (received chain, own landmark) pair gives two rows: its mean offset
+    along the landmark's normal and its relative angle.  Offset variance: the own c0's (the
+    filter's), the sender's c0 (the wire's), the residual misfit; angle variance: the two
+    robots' heading variances (a map's orientation error is the heading error of the robot
+    that drew it), plus the misfit's slope noise over ``independent_spacing_m`` samples.
+    The MAP correction under the detection's covariance as prior is found by Gauss-Newton,
+    re-associating at the gates ``gates_m`` in turn (coarse to fine), rows beyond
+    ``row_gate_chi2`` (normalised) dropped as wrong associations.
+
+    The correction is refused unless (1) its Mahalanobis distance to the detection is
+    within ``max_mahalanobis`` (chi^2, 3 dof, 99.9 %), (2) the rows agree with each other
+    (their chi^2 within its 99 % bound) and (3) the overlap geometry constrains at least
+    one direction at least ``constrained_ratio`` times as well as the prior does (whitened
+    information eigenvalue).  Directions it does not constrain keep the detection's value:
+    with parallel walls only, the slide along them is not corrected.
+
+    Returns the refined transform (its ``pose``; ``cov`` is the posterior of the
+    alignment alone, the report's ``posterior_cov``) and the report.
+    """
+    own, normals, own_slots = own_map_samples(slam)
+    pts_l = [_densify([chain], 0.02) for chain in chains_l]
+    identity = AlignmentReport(0, 0, (0.0, 0.0, 0.0), float("nan"), float("nan"), False)
+    if not len(own) or not any(len(v) for v in pts_l):
+        return transform, identity
+    prior = np.asarray(transform.cov, float) + np.eye(3) * 1e-12
+    prior_inv = np.linalg.inv(prior)
+    heading_var = float(slam.ekf.P[2, 2]) + heading_var_l
+    base = np.array(transform.pose, float)
+    delta = np.zeros(3)
+    current = prior
+    it = 0
+    rows: list[OverlapRow] = []
+    e = W = J = np.empty(0)
+    chi2_before = float("nan")
+    for gate in gates_m:
+        for _ in range(max_iterations):
+            it += 1
+            rows = overlap_rows(base + delta, pts_l, own, normals, own_slots, gate,
+                                min_length_m)
+            if not rows:
+                return transform, replace(identity, iterations=it)
+            e, var, J = _stack(rows, slam, c0_vars_l, heading_var, misfit_floor_m,
+                               angle_floor_rad, independent_spacing_m)
+            # innovation gate: the row's own variance and the transform's current one
+            keep = e**2 <= row_gate_chi2 * (var + np.einsum("ij,jk,ik->i", J, current, J))
+            if not keep.any():
+                return transform, replace(identity, matched=len(rows), iterations=it)
+            e, var, J = e[keep], var[keep], J[keep]
+            W = 1.0 / var
+            if np.isnan(chi2_before):
+                chi2_before = float(e @ (W * e))
+            H = (J * W[:, None]).T @ J + prior_inv
+            g = (J * W[:, None]).T @ e + prior_inv @ delta
+            step = -np.linalg.solve(H, g)
+            current = np.linalg.inv(H)
+            delta += step
+            if np.max(np.abs(step)) < 1e-5:
+                break
+    info = (J * W[:, None]).T @ J
+    posterior = np.linalg.inv(info + prior_inv)
+    posterior = 0.5 * (posterior + posterior.T)
+    # whitened information: how many times better than the prior each direction is known
+    chol = np.linalg.cholesky(prior)
+    lam, vec = np.linalg.eigh(chol.T @ info @ chol)
+    constrained = lam >= constrained_ratio
+    # keep the correction only along the directions the overlaps constrain
+    whitened = np.linalg.solve(chol, delta)
+    kept = chol @ (vec[:, constrained] @ (vec[:, constrained].T @ whitened))
+    chi2 = float(e @ (W * e))
+    mahalanobis = float(kept @ prior_inv @ kept)
+    dof = max(1, len(e) - int(np.count_nonzero(constrained)))
+    accept = bool(constrained.any() and mahalanobis <= max_mahalanobis
+                  and chi2 <= _chi2_99(dof))
+    report = AlignmentReport(matched=len(e), iterations=it,
+                             correction=(float(kept[0]), float(kept[1]), float(kept[2])),
+                             rms_before_m=chi2_before, rms_after_m=chi2, applied=accept,
+                             constrained_dof=int(np.count_nonzero(constrained)),
+                             posterior_cov=posterior)
     if not accept:
         return transform, report
-    pose = np.array([x + delta[0], y + delta[1], wrap_angle(th + delta[2])])
+    pose = base + kept
+    pose[2] = wrap_angle(float(pose[2]))
     pose.flags.writeable = False
-    return replace(transform, pose=pose), report
+    posterior.flags.writeable = False
+    return replace(transform, pose=pose, cov=posterior), report
+
+
+def _stack(rows: list[OverlapRow], slam: PolySlam, c0_vars_l: list[float], heading_var: float,
+           misfit_floor_m: float, angle_floor_rad: float, spacing_m: float
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Residuals, variances and Jacobians (k, 3) of the rows: offset then angle of each."""
+    e, var, J = [], [], []
+    for row in rows:
+        # our c0 moves the curve along its dependent axis, i.e. along the normal by at most
+        # that much: its full variance (conservative)
+        own_var = float(slam.ekf.P[3 + row.slot, 3 + row.slot])
+        misfit = max(row.misfit_var, misfit_floor_m**2)
+        e.append(row.offset_m)
+        var.append(own_var + c0_vars_l[row.chain] + misfit)
+        J.append(row.jac_offset)
+        n_independent = max(2.0, row.length_m / spacing_m)
+        e.append(row.angle_rad)
+        var.append(heading_var + 12.0 * misfit / (n_independent * row.length_m**2)
+                   + angle_floor_rad**2)
+        J.append(row.jac_angle)
+    return np.array(e), np.array(var), np.array(J)
+
+
+def _chi2_99(dof: int) -> float:
+    """99 % point of chi^2(dof) (Wilson-Hilferty; within 1 % of the exact value)."""
+    z = 2.3263478740408408
+    k = float(dof)
+    return k * (1.0 - 2.0 / (9.0 * k) + z * math.sqrt(2.0 / (9.0 * k))) ** 3
 
 
 def _densify(chains: list[np.ndarray], step_m: float) -> np.ndarray:

@@ -35,7 +35,7 @@ import numpy as np
 from slam_core.geometry import nearest_points
 from slam_core.polynomial import PolyFit
 from slam_core.slam import PolySlam
-from slam_core.team.alignment import AlignmentReport, own_map_samples, refine_transform
+from slam_core.team.alignment import AlignmentReport, align_maps, own_map_samples
 from slam_core.team.fusion import NewCurve, Overlap, fuse, overlap_offset
 from slam_core.team.polyline import fit_polyline, polynomial_to_polyline
 from slam_core.team.transform import FrameTransform
@@ -119,7 +119,14 @@ class IntegrationReport:
     withheld: int = 0
     """New curves not inserted: less certain than ``new_max_std_m``."""
     map_full: int = 0
+    unverified: int = 0
+    """New pieces not inserted: their curve does not run along one of ours within
+    ``new_verified_m`` (the overlap that would vouch for it)."""
     alignment: AlignmentReport | None = None
+    transform_pose: np.ndarray | None = None
+    """(3,) posterior mean of the rendezvous transform after the fused overlaps."""
+    transform_cov: np.ndarray | None = None
+    """(3, 3) its covariance (what the new curves were inserted with)."""
 
 
 def _chain(entry: PolyEntry, max_sag_m: float) -> np.ndarray:
@@ -202,8 +209,8 @@ def transform_inverse_point(transform: FrameTransform, point_j: np.ndarray) -> n
 
 def _overlaps(slam: PolySlam, entry: PolyEntry, chain_j: np.ndarray,
               transform: FrameTransform, own: np.ndarray, own_slots: np.ndarray,
-              match_own: bool, cover_m: float, min_points: int, misfit_floor_m: float
-              ) -> list[Overlap]:
+              match_own: bool, cover_m: float, min_points: int, misfit_floor_m: float,
+              heading_var: float) -> list[Overlap]:
     """Overlaps of one received chain (in j's frame) with the receiver's landmarks."""
     if not match_own:
         return []
@@ -216,7 +223,7 @@ def _overlaps(slam: PolySlam, entry: PolyEntry, chain_j: np.ndarray,
         if np.count_nonzero(mine) < min_points:
             continue
         ov = overlap_offset(slam, int(slot), pts[mine], to_sender_frame(transform, pts[mine]),
-                            transform, entry.axis, entry.c0_var, misfit_floor_m)
+                            transform, entry.axis, entry.c0_var, misfit_floor_m, heading_var)
         if ov is not None:
             out.append(ov)
     return out
@@ -244,7 +251,9 @@ def integrate_map_delta(slam: PolySlam, delta: MapDelta, transform: FrameTransfo
                         trim_covered: bool = True, cover_m: float = 0.1,
                         overlap_min_m: float = 0.1,
                         new_max_std_m: float = math.inf,
-                        receiver_id: str | None = None) -> IntegrationReport:
+                        receiver_id: str | None = None, angle_rows: bool = True,
+                        new_below_own: str | None = None,
+                        new_verified_m: float | None = None) -> IntegrationReport:
     """Fold a teammate's MapDelta into ``slam``'s map (in place), by covariance.
 
     Every received polynomial is converted and refitted *before* the map is touched, so an
@@ -259,15 +268,27 @@ def integrate_map_delta(slam: PolySlam, delta: MapDelta, transform: FrameTransfo
         this robot's current pose as ``x_j``.
     cov_l : (3, 3) l's pose covariance at the rendezvous.
     detection_cov : (3, 3) covariance of (d, alpha_jl, alpha_lj).
-    align : linearise at the transform refined by matching the received chains against
-        this robot's own map (:mod:`slam_core.team.alignment`; not in the paper).  The
-        prior of the transform stays the detection's: the map's information enters once,
-        through the fused overlaps.
+    align : linearise at the transform refined by the map-to-map alignment of the received
+        chains with this robot's own map (:func:`slam_core.team.alignment.align_maps`; not
+        in the paper).  The prior of the transform stays the detection's: the map's
+        information enters once, through the fused overlaps.
+    angle_rows : each overlap at least 0.3 m long also fuses the relative angle of the two
+        curves (a measurement of the transform's heading), not only their offset.
     trim_covered : ``False`` inserts every received curve whole as new landmarks (no
         overlap fusion; the paper's "append"), for comparison.
     receiver_id : this robot's id: its own landmarks, forwarded back to it by a teammate,
         are then recognised as already held.
+    new_max_std_m, new_below_own, new_verified_m : which new curves are inserted (default:
+        all; the others are counted in the report).  ``new_max_std_m``: only those whose
+        c0 standard deviation after the fused overlaps (transform included) is below it;
+        ``new_below_own="median"``: below the median of our own landmarks'; ``"pose"``:
+        below what a landmark we map now at the sonar's range would be given (pose
+        position, heading times the range, range noise); ``new_verified_m``: only pieces
+        of a received curve that also runs along one of our landmarks within that offset.
+        Measured in docs/team-link.md: none of them makes the map more accurate.
     """
+    if new_below_own not in (None, "median", "pose"):
+        raise ValueError(f"new_below_own must be None, 'median' or 'pose', got {new_below_own!r}")
     cfg = slam.config
     # Sigma of T_l0,j0 without j's own pose, which enters as correlation through jac_pose_j
     rest_cov = (transform.jac_pose_l @ cov_l @ transform.jac_pose_l.T
@@ -275,8 +296,10 @@ def integrate_map_delta(slam: PolySlam, delta: MapDelta, transform: FrameTransfo
     report = IntegrationReport(received=len(delta.entries))
     chains = [_chain(entry, max_sag_m) for entry in delta.entries]
     linearised = transform
+    heading_var = float(slam.ekf.P[2, 2] + cov_l[2, 2]) if angle_rows else math.inf
     if align and chains:
-        linearised, report.alignment = refine_transform(transform, chains, slam)
+        linearised, report.alignment = align_maps(
+            transform, chains, slam, [e.c0_var for e in delta.entries], float(cov_l[2, 2]))
     own, _, own_slots = own_map_samples(slam)
     match_own = bool(trim_covered and len(own))
     min_points = max(4, int(round(overlap_min_m / 0.02)))
@@ -289,7 +312,7 @@ def integrate_map_delta(slam: PolySlam, delta: MapDelta, transform: FrameTransfo
                          bool)
         chain_j = linearised.apply(chain_l)
         found = _overlaps(slam, entry, chain_j, linearised, own, own_slots, match_own, cover_m,
-                          min_points, max_sag_m)
+                          min_points, max_sag_m, heading_var)
         # information already held is not fused again
         report.already_held += sum(bool(known[ov.slot]) for ov in found)
         overlaps += [replace(ov, tag=pairs) for ov in found if not known[ov.slot]]
@@ -299,16 +322,34 @@ def integrate_map_delta(slam: PolySlam, delta: MapDelta, transform: FrameTransfo
             # a curve we hold (through another robot's transform) may lie farther off
             reach = cover_m * (3.0 if known.any() else 1.0)
             pieces = uncovered_pieces(chain_j, own, cover_m=reach, overlap_m=cover_m)
+            if new_verified_m is not None and not any(abs(ov.offset_m) <= new_verified_m
+                                                      for ov in found):
+                report.unverified += len(pieces)
+                pieces = []
         new += [replace(_new_curve(entry, fit, linearised), tag=pairs) for piece in pieces
                 for fit in fit_polyline(piece, degree=cfg.degree,
                                         noise_std_m=cfg.range_noise_std_m,
                                         chain_sag_m=max_sag_m)]
     report.fitted = len(overlaps) + len(new)
     t_a = np.array(linearised.pose, float)
-    result = fuse(slam, transform, rest_cov, t_a, overlaps, new, new_max_std_m)
+    limit_m = new_max_std_m
+    if new_below_own == "pose":
+        # what a landmark this robot maps now at the sonar's range would be given
+        P = slam.ekf.P
+        pose_var = (float(np.linalg.eigvalsh(P[:2, :2])[-1]) + cfg.max_range_m**2 * float(P[2, 2])
+                    + cfg.range_noise_std_m**2)
+        limit_m = min(limit_m, math.sqrt(pose_var))
+    elif new_below_own == "median":
+        lm = slam.landmarks
+        own_var = [float(slam.ekf.P[3 + slot, 3 + slot]) for slot in range(lm.count)
+                   if int(lm.ids[slot]) not in slam.received_ids]
+        if own_var:
+            limit_m = min(limit_m, math.sqrt(float(np.median(own_var))))
+    result = fuse(slam, transform, rest_cov, t_a, overlaps, new, limit_m)
     report.merged, report.gated = result.fused, result.gated
     report.created, report.map_full = result.created, result.map_full
     report.withheld = result.withheld
+    report.transform_pose, report.transform_cov = result.transform_pose, result.transform_cov
     lm = slam.landmarks
     for slot, pairs in result.fused_tags:
         lid = int(lm.ids[slot])

@@ -65,6 +65,10 @@ class Overlap:
     """Variance of the offset from everything but t (sender's c0, misfit), m^2."""
     tag: object = None
     """The caller's label, handed back in :attr:`FusionResult.fused_tags`."""
+    angle_rad: float = 0.0
+    """Angle of the received curve relative to the landmark over the overlap, at t_a."""
+    angle_var: float = math.inf
+    """Its variance from everything but t (rad^2); inf: no angle row."""
 
 
 @dataclass(frozen=True)
@@ -101,9 +105,19 @@ class FusionResult:
 
 def overlap_offset(slam: PolySlam, slot: int, points_j: np.ndarray, points_l: np.ndarray,
                    transform: FrameTransform, axis_l: int, c0_var_l: float,
-                   misfit_floor_m: float) -> Overlap | None:
+                   misfit_floor_m: float, heading_var: float = math.inf,
+                   min_angle_length_m: float = 0.3, spacing_m: float = 0.1,
+                   angle_floor_rad: float = 0.002) -> Overlap | None:
     """The :class:`Overlap` of received points (K, 2) — in j's frame at t_a and in l's
-    frame — with landmark ``slot``; None when fewer than 4 points lie in its domain."""
+    frame — with landmark ``slot``; None when fewer than 4 points lie in its domain.
+
+    With a finite ``heading_var`` (the two robots' heading variances: a map's orientation
+    error is the heading error of the robot that drew it) and an overlap at least
+    ``min_angle_length_m`` long, the overlap also gives an angle row: the relative angle
+    of the two curves, variance ``heading_var`` + the misfit's slope noise over samples
+    ``spacing_m`` apart + ``angle_floor_rad``^2 (:func:`slam_core.team.alignment.align_maps`
+    uses the same rows).
+    """
     lm = slam.landmarks
     a = int(lm.axis[slot])
     u, v = points_j[:, a], points_j[:, 1 - a]
@@ -128,8 +142,21 @@ def overlap_offset(slam: PolySlam, slot: int, points_j: np.ndarray, points_l: np
     e_vl[1 - axis_l] = 1.0
     g_c0 = float(np.mean(e @ (np.array([[c, -s], [s, c]]) @ e_vl)))
     misfit = max(float(np.var(resid)), misfit_floor_m**2)
+    angle, angle_var = 0.0, math.inf
+    length = float(np.ptp(u) * math.sqrt(1.0 + float(np.mean(slope)) ** 2))
+    if math.isfinite(heading_var) and length >= min_angle_length_m:
+        wc = w - w.mean()
+        rate = float(wc @ (resid - resid.mean())) / float(wc @ wc)
+        # relative angle: atan(p' + d resid/du) - atan(p'), averaged over the overlap; with
+        # x2 as the variate the curve's direction angle is pi/2 - atan(p')
+        angle = float(np.mean(np.arctan(slope + rate) - np.arctan(slope))) * (1 - 2 * a)
+        lin = np.polyval(np.polyfit(wc, resid, 1), wc)
+        scatter = max(float(np.mean((resid - lin) ** 2)), misfit_floor_m**2)
+        n_independent = max(2.0, length / spacing_m)
+        angle_var = (heading_var + 12.0 * scatter / (n_independent * length**2)
+                     + angle_floor_rad**2)
     return Overlap(slot=slot, offset_m=float(resid.mean()), g_t=g_t,
-                   var=g_c0**2 * c0_var_l + misfit)
+                   var=g_c0**2 * c0_var_l + misfit, angle_rad=angle, angle_var=angle_var)
 
 
 def fuse(slam: PolySlam, transform_prior: FrameTransform, rest_cov: np.ndarray,
@@ -165,9 +192,10 @@ def fuse(slam: PolySlam, transform_prior: FrameTransform, rest_cov: np.ndarray,
 
     if overlaps:
         k = len(overlaps)
-        H = np.zeros((k, n + 3))
-        y = np.empty(k)
-        R = np.empty(k)
+        angled = [i for i, ov in enumerate(overlaps) if math.isfinite(ov.angle_var)]
+        H = np.zeros((k + len(angled), n + 3))
+        y = np.empty(k + len(angled))
+        R = np.empty(k + len(angled))
         dt = t_offset()
         for i, ov in enumerate(overlaps):
             q = 3 + ov.slot
@@ -176,9 +204,17 @@ def fuse(slam: PolySlam, transform_prior: FrameTransform, rest_cov: np.ndarray,
             # y = z - h(Z_hat) = (c0_q_hat + d) - (c0_q_hat - g_T (t_hat - t_a))
             y[i] = ov.offset_m + float(ov.g_t @ dt)
             R[i] = ov.var
+        for row, i in enumerate(angled, start=k):
+            # the received curve turns with t's heading: z = angle(t_a), h = -(t_th - t_a,th)
+            H[row, n + 2] = -1.0
+            y[row] = overlaps[i].angle_rad + float(dt[2])
+            R[row] = overlaps[i].angle_var
         S = H @ PZ @ H.T + np.diag(R)
         ok = y**2 <= OVERLAP_GATE_CHI2 * np.diag(S)
-        result.gated = int(k - np.count_nonzero(ok))
+        # an overlap whose offset is refused gives no angle row either
+        for row, i in enumerate(angled, start=k):
+            ok[row] &= ok[i]
+        result.gated = int(k - np.count_nonzero(ok[:k]))
         if ok.any():
             H, y, S = H[ok], y[ok], S[np.ix_(ok, ok)]
             PHt = PZ @ H.T
@@ -187,9 +223,9 @@ def fuse(slam: PolySlam, transform_prior: FrameTransform, rest_cov: np.ndarray,
             Z += K @ y
             PZ -= K @ PHt.T
             PZ = 0.5 * (PZ + PZ.T)
-            result.fused = int(np.count_nonzero(ok))
-            result.fused_tags = [(ov.slot, ov.tag) for ov, kept in zip(overlaps, ok, strict=True)
-                                 if kept]
+            result.fused = int(np.count_nonzero(ok[:k]))
+            result.fused_tags = [(ov.slot, ov.tag) for ov, kept in zip(overlaps, ok[:k],
+                                                                         strict=True) if kept]
             shift = Z[:3] - pose_before
             result.pose_shift = (float(shift[0]), float(shift[1]),
                                  float(wrap_angle(float(shift[2]))))
