@@ -45,8 +45,8 @@ import numpy as np
 
 from slam_core.config import SlamConfig
 from slam_core.errors import PolyslamError
+from slam_core.robot_id import id_problem
 from slam_core.slam import PolySlam
-from slam_core.team.wire import id_problem
 
 try:  # the interpreter's built-in SHA-256: hashlib loads OpenSSL, ~3.6 MiB of the daemon's RSS
     from _sha2 import sha256  # Python >= 3.12

@@ -36,14 +36,13 @@ from typing import TypeAlias
 import numpy as np
 
 from slam_core.errors import PolyslamError
+from slam_core.robot_id import MAX_ID_BYTES, id_problem
 
 MAGIC = b"PS"
 #: Format version of a MapDelta that carries provenance (``PolyEntry.origin``); every other
 #: frame is written as version 1, which version 2 extends.  :func:`decode` reads both.
 VERSION = 2
 VERSION_1 = 1
-#: Maximum UTF-8 length of a robot id, bytes.
-MAX_ID_BYTES = 16
 #: Maximum polynomial entries and removed ids in one MapDelta (each).
 MAX_ENTRIES = 1024
 MAX_REMOVED = 1024
@@ -151,20 +150,6 @@ def _uint_problem(value: int, bits: int) -> str | None:
     if 0 <= value < (1 << bits):
         return None
     return f"must be an unsigned {bits}-bit integer, got {value}"
-
-
-def id_problem(value: str) -> str | None:
-    """Why ``value`` cannot be a robot id on the wire, or None (1..16 bytes of printable
-    UTF-8)."""
-    try:
-        raw = value.encode("utf-8")
-    except UnicodeEncodeError:
-        return "is not encodable as UTF-8"
-    if not 1 <= len(raw) <= MAX_ID_BYTES:
-        return f"must be 1..{MAX_ID_BYTES} bytes of UTF-8, got {len(raw)}"
-    if not value.isprintable():
-        return f"must be printable, got {value!r}"
-    return None
 
 
 def _cov_problem(upper: Sequence[float]) -> tuple[int, str] | None:
