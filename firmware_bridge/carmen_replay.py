@@ -347,7 +347,7 @@ class ReplayAgent:
         else:
             increment = compose(inverse(self.scans[k - 1].pose), self.scans[k].pose)
             wheels = self.settings.odometry.measure(increment, self._odometry_rng)
-        t0 = time.perf_counter()
+        t0 = time.process_time()  # CPU: the machine replays are measured on is shared
         if self.settings.scan_odometry and k:
             # one prediction by the fused increment, then the ranges with no further motion
             slam.predict_increment(*self._scan_odometry(wheels))
@@ -359,7 +359,7 @@ class ReplayAgent:
             rep = slam.step(float(dl), float(dr), z if last else no_ranges)
             self.diverged += rep.diverged
             self.updates += rep.updates
-        self.step_s[k] = time.perf_counter() - t0
+        self.step_s[k] = time.process_time() - t0
         dr = self.dead_reckoning_poses[k - 1] if k else np.zeros(3)
         for dl, dr_m in wheels:
             dr = drive(dr, float(dl), float(dr_m), slam.config.wheelbase_m)
@@ -676,7 +676,7 @@ def format_table(summary: dict) -> str:
              f"{len(summary['beams_deg'])} beams, max range {s['max_range_m']:g} m, "
              f"wheel slip {odo['wheel_slip_std']:g}, wheelbase {odo['wheelbase_m']:g} m",
              f"{'robot':6} {'scans':>5} {'ATE [m]':>8} {'DR ATE':>7} {'nu [m]':>7} "
-             f"{'mu (NEES)':>10} {'step ms med/p99':>16} {'landmarks':>9} {'map full':>8}"]
+             f"{'mu (NEES)':>10} {'CPU ms med/p99':>16} {'landmarks':>9} {'map full':>8}"]
     for rid, r in summary["robots"].items():
         lines.append(f"{rid:6} {r['scans']:5d} {_fmt(r['ate_rmse_m'], 8, 3)} "
                      f"{_fmt(r['dead_reckoning_ate_rmse_m'], 7, 3)} "
@@ -701,7 +701,8 @@ def format_table(summary: dict) -> str:
     lines.append("ATE and nu against the corrected poses and the cloud of all scans "
                  "(frame of each robot's first pose); DR ATE: dead reckoning, the same "
                  "odometry with no range; mu: time-averaged pose NEES, 3 dof (ideal 3); "
-                 "step: one scan (3 filter steps).")
+                 "CPU ms: process time of one scan (3 filter steps; with "
+                 "--scan-odometry the scan-to-scan alignment and 1 step).")
     return "\n".join(lines)
 
 

@@ -107,6 +107,9 @@ class SlamConfig:
     down to sigma_min_m)."""
     align_max_iterations: int = 8
     """choice: iterate budget of the alignment."""
+    align_min_pairs: int = 6
+    """choice: the alignment is refused with fewer beam-landmark pairs than this (3 is the
+    least that can fix a pose; five ultrasound beams rarely give more than 4)."""
     align_gate_chi2: float = 0.0
     """choice: > 0: the prediction is inconsistent with the alignment when
     d^T (P_pose + C_align)^-1 d exceeds this (11.34: 99 % of chi^2 with 3 dof) and its pose
@@ -218,7 +221,7 @@ def validate(cfg: SlamConfig, source: str = "") -> None:
     for name in ("max_landmarks", "degree", "eps_bad", "eps_cluster", "max_clusters",
                  "cluster_max_age_steps", "update_iterations", "candidates_per_beam",
                  "jcbb_max_nodes", "confirm_min_support", "nis_window_steps",
-                 "align_max_iterations"):
+                 "align_max_iterations", "align_min_pairs"):
         val = getattr(cfg, name)
         _check(isinstance(val, int) and not isinstance(val, bool) and val >= 1, name,
                f"expected a positive integer, got {val!r}", source)

@@ -325,7 +325,8 @@ class PolySlam:
         pts = body_points(self._sensor_xy[sensors], self._sensor_beta[sensors], z)
         settings = AlignSettings(window_start_m=cfg.align_window_m,
                                  window_end_m=cfg.sigma_min_m,
-                                 max_iterations=cfg.align_max_iterations)
+                                 max_iterations=cfg.align_max_iterations,
+                                 min_pairs=cfg.align_min_pairs)
         res = align(pts, self._R, pose, target, settings)
         # refused: too few pairs, nothing constrained, or fewer close pairs than the
         # prediction itself had (a worse fit, not a correction)
