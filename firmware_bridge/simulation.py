@@ -52,6 +52,8 @@ class RobotRun:
     map_errors_m: np.ndarray = field(init=False)
     ate_rmse_m: float = field(init=False)
     coverage: float = field(init=False)
+    phantom_share: float = field(init=False)
+    """Share of the mapped length farther than 10 cm from every true boundary."""
     """Fraction of the true boundary within 5 cm of the map."""
     diverged_steps: int = 0
     map_full_events: int = 0
@@ -75,6 +77,7 @@ class RobotRun:
         to_world = lambda pts: transform_points(self.true_start_pose, pts)  # noqa: E731
         self.map_error_m, self.map_errors_m = metrics.map_error(
             self.map, distance_to_boundary, to_world)
+        self.phantom_share = metrics.phantom_share(self.map, distance_to_boundary, to_world)
         self.coverage = float("nan")
         if boundary_points is not None:
             pts = metrics.map_points(self.map, to_world)
@@ -90,6 +93,7 @@ class RobotRun:
             "step_ms_p99": float(np.percentile(self.step_s, 99) * 1e3),
             "landmarks": int(self.landmarks[-1]),
             "coverage": self.coverage,
+            "phantom_share": self.phantom_share,
             "map_full_events": self.map_full_events,
             "updates": self.updates,
             "nis_per_dof": self.nis_sum / self.nis_dof if self.nis_dof else float("nan"),

@@ -164,7 +164,8 @@ def run_team_mode(args: argparse.Namespace, world: World, config: SlamConfig,
         rob["bytes_received"] = float(np.mean([c.bytes_received for c in counters]))
         rob["rendezvous"] = float(np.mean([c.rendezvous for c in counters]))
         rob["single_robot"] = {k: alone["robots"][rid][k] for k in
-                               ("nees_mean", "map_error_m", "ate_rmse_m", "landmarks", "coverage")}
+                               ("nees_mean", "map_error_m", "ate_rmse_m", "landmarks", "coverage",
+                                "phantom_share")}
         common = [j.common_error[rid] for j in jobs if rid in j.common_error]
         if common:
             rob["common_part"] = {
@@ -222,6 +223,7 @@ def summarize(runs: dict[str, list[RobotRun]], n_runs: int, seed: int) -> dict:
             "step_ms_p99": float(np.percentile(steps, 99) * 1e3),
             "landmarks": float(np.mean([p["landmarks"] for p in per])),
             "coverage": float(np.mean([p["coverage"] for p in per])),
+            "phantom_share": float(np.nanmean([p["phantom_share"] for p in per])),
             "diverged_runs": int(sum(p["diverged_steps"] > 0 for p in per)),
             "nees_band_95": list(metrics.nees_band(3, nees_all.shape[0])),
             "anees_in_band_fraction": _anees_in_band(nees_all),
