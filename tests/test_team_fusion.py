@@ -55,7 +55,7 @@ def _noisy_wall(rng, wall, frame_pose):
     return a + shift, b + shift
 
 
-def _scenario(seed: int, align: bool):
+def _scenario(seed: int, align: bool, angle_rows: bool = False):
     rng = np.random.default_rng(seed)
     start_l = np.array([rng.uniform(-2, 2), rng.uniform(-2, 2), rng.uniform(-math.pi, math.pi)])
     now_j = np.array([1.0, 0.5, rng.uniform(-math.pi, math.pi)])
@@ -77,7 +77,8 @@ def _scenario(seed: int, align: bool):
                         slam_j.ekf.pose_cov.copy(), POSE_COV, DET_COV)
     entries, _ = map_delta_entries(slam_l, PeerLedger())
     delta = wire.decode(wire.encode(wire.MapDelta("l", 1, 1, entries, ())))
-    report = integrate_map_delta(slam_j, delta, T, POSE_COV, DET_COV, align=align)
+    report = integrate_map_delta(slam_j, delta, T, POSE_COV, DET_COV, align=align,
+                                 angle_rows=angle_rows)
     return slam_j, true_j, report
 
 
@@ -91,12 +92,12 @@ def _nees(slam: PolySlam, true_pose: np.ndarray) -> tuple[float, int]:
     return float(e @ np.linalg.solve(slam.ekf.P, e)), slam.ekf.dim
 
 
-@pytest.mark.parametrize("align", [False, True])
-def test_fused_state_is_consistent_over_seeds(align):
+@pytest.mark.parametrize("align, angle_rows", [(False, False), (True, False), (True, True)])
+def test_fused_state_is_consistent_over_seeds(align, angle_rows):
     values, dims = [], set()
     fused = created = 0
     for seed in range(100):
-        slam, true_pose, report = _scenario(seed, align)
+        slam, true_pose, report = _scenario(seed, align, angle_rows)
         fused += report.merged
         created += report.created
         value, dim = _nees(slam, true_pose)

@@ -251,7 +251,7 @@ def integrate_map_delta(slam: PolySlam, delta: MapDelta, transform: FrameTransfo
                         trim_covered: bool = True, cover_m: float = 0.1,
                         overlap_min_m: float = 0.1,
                         new_max_std_m: float = math.inf,
-                        receiver_id: str | None = None, angle_rows: bool = True,
+                        receiver_id: str | None = None, angle_rows: bool = False,
                         new_below_own: str | None = None,
                         new_verified_m: float | None = None) -> IntegrationReport:
     """Fold a teammate's MapDelta into ``slam``'s map (in place), by covariance.
@@ -273,7 +273,9 @@ def integrate_map_delta(slam: PolySlam, delta: MapDelta, transform: FrameTransfo
         in the paper).  The prior of the transform stays the detection's: the map's
         information enters once, through the fused overlaps.
     angle_rows : each overlap at least 0.3 m long also fuses the relative angle of the two
-        curves (a measurement of the transform's heading), not only their offset.
+        curves (a measurement of the transform's heading), not only their offset.  Off by
+        default: in the paper arena it made r3 more over-confident (100 runs, µ 8.70 ->
+        9.08) and no map more accurate; docs/team-link.md.
     trim_covered : ``False`` inserts every received curve whole as new landmarks (no
         overlap fusion; the paper's "append"), for comparison.
     receiver_id : this robot's id: its own landmarks, forwarded back to it by a teammate,
