@@ -188,7 +188,9 @@ def rerun_target(text: str) -> str:
     if not text.endswith(".rrd"):
         raise argparse.ArgumentTypeError(f"expected FILE.rrd, a rerun+http:// URL or nothing "
                                          f"(spawn a viewer), got {text!r}")
-    return str(json_output(text))
+    if Path(text).is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a directory; give a FILE.rrd")
+    return str(json_output(text))  # missing parent directories are made (as for --json)
 
 
 def add_rerun_option(parser: argparse.ArgumentParser) -> None:

@@ -96,7 +96,11 @@ class LiveView:
         elif is_url(target):
             self.rec.connect_grpc(target)
         else:
-            self.rec.save(target)
+            try:
+                Path(target).parent.mkdir(parents=True, exist_ok=True)
+                self.rec.save(target)
+            except (OSError, RuntimeError) as err:
+                raise UsageError(f"--rerun {target}: cannot write it ({err})") from None
         self.rec.send_recording_name(recording)
 
     # ---------------------------------------------------------------- time

@@ -33,6 +33,10 @@ INPUTS = {
     "robot_bad_key.toml": GOOD_ROBOT.replace("[state]", "[state]\ndirectory = 'x'").encode(),
     "a_file": b"x\n",
     "status.json": json.dumps({"format": "polyslam-status", "version": 1}).encode(),
+    "empty.log": b"",
+    "team.key": b"%064x\n" % 7,
+    "bad.key": b"zz\n",
+    "dir.rrd/keep": b"",
 }
 
 #: (case id, argv after `polyslam`, what the one line must contain)
@@ -113,6 +117,33 @@ CASES = [
     ("link-is-a-directory", ["mock-serial", "--robot", "r1", "--link", "."], "is a directory"),
     ("link-is-a-file", ["mock-serial", "--robot", "r1", "--link", "a_file"],
      "not a symbolic link"),
+    ("rerun-not-rrd", ["simulate", "--rerun", "view.txt"], "--rerun: expected FILE.rrd"),
+    ("rerun-is-a-directory", ["simulate", "--rerun", "dir.rrd"], "is a directory"),
+    ("rerun-under-a-file", ["replay", "carmen", str(CSAIL), "--rerun", "a_file/x.rrd"],
+     "a_file is not a directory"),
+    ("run-rerun-not-rrd", ["run", "--config", "nowhere.toml", "--rerun", "x.txt"], "--rerun"),
+    # options added after the first table
+    ("bench-team-scale-zero", ["bench", "--team-scale", "0"], "--team-scale: must be"),
+    ("bench-time-scale-zero", ["bench", "--time-scale", "0"], "--time-scale: must be"),
+    ("stop-attempts-zero", ["stop", "--config", "nowhere.toml", "--attempts", "0"],
+     "--attempts: must be an integer >= 1"),
+    ("stop-config-missing", ["stop", "--config", "nowhere.toml"], "nowhere.toml: cannot read"),
+    ("stop-config-binary", ["stop", "--config", "binary.dat"], "binary.dat: not a TOML text"),
+    ("mock-world-detect-period-zero", ["mock-world", "--key", "team.key",
+                                       "--detect-period-ms", "0"], "--detect-period-ms"),
+    ("mock-world-listen-garbage", ["mock-world", "--key", "team.key", "--listen", "garbage"],
+     "listen: must be a list of endpoints"),
+    ("mock-world-key-not-hex", ["mock-world", "--key", "bad.key"], "must be hex digits"),
+    ("mock-serial-firmware-text", ["mock-serial", "--robot", "r1", "--firmware", "abc"],
+     "--firmware"),
+    ("carmen-detection-range-negative", ["replay", "carmen", str(CSAIL), "--detection-range",
+                                         "-1"], "--detection-range: must be"),
+    ("carmen-angles-text", ["replay", "carmen", str(CSAIL), "--angles", "abc"],
+     "expected degrees separated by commas"),
+    ("carmen-wheelbase-zero", ["replay", "carmen", str(CSAIL), "--odometry-noise", "0.1,0"],
+     "WHEELBASE_M must be > 0"),
+    ("replay-log-empty", ["replay", "log", "empty.log"], "empty.log: empty"),
+    ("status-not-json", ["status", "--file", "a_file"], "a_file: cannot read the status"),
 ]
 
 
@@ -136,7 +167,10 @@ def results(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess, bo
         cwd = base / case[0]
         cwd.mkdir()
         for name, content in INPUTS.items():
+            (cwd / name).parent.mkdir(exist_ok=True)
             (cwd / name).write_bytes(content)
+            if name.endswith(".key"):
+                (cwd / name).chmod(0o600)
         before = _tree(cwd)
         proc = _polyslam(case[1], cwd)
         return proc, _tree(cwd) == before
@@ -160,7 +194,7 @@ def test_bad_input_is_one_line_and_exit_2(results, case_id, argv, expected):
 
 def test_the_table_covers_every_command():
     covered = {argv[0] for _, argv, _ in CASES}
-    assert {"simulate", "replay", "bench", "mock-serial", "mock-world", "run",
+    assert {"simulate", "replay", "bench", "mock-serial", "mock-world", "run", "stop",
             "status"} <= covered
 
 

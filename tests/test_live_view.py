@@ -127,9 +127,11 @@ def test_simulate_rerun_logs_the_first_seed_and_reports_the_same_figures(tmp_pat
     """The logged seed runs in the CLI's process; its figures are those of the same seed
     run without a view (step times aside)."""
     path, js = tmp_path / "sim.rrd", tmp_path / "sim.json"
-    assert cli.main(["simulate", "--single-robot", "--robot", "r3", "--seed", "4",
-                     "--rerun", str(path), "--json", str(js)]) == 0
-    assert f"rerun {path}" in capsys.readouterr().out
+    assert cli.main(["simulate", "--single-robot", "--robot", "r3", "--robot", "r3", "--seed",
+                     "4", "--rerun", str(path), "--json", str(js)]) == 0
+    out = capsys.readouterr().out
+    assert f"rerun {path}" in out
+    assert "r3 1/1 runs" in out or "r3 0/1 runs" in out  # a repeated --robot runs once
     rrd = Rrd(path)
     assert rrd.rows["/polyslam/r3/pose"] == WORLD.steps and "/polyslam/r1/pose" not in rrd.rows
     logged = json.loads(js.read_text())["robots"]["r3"]

@@ -20,7 +20,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "bench",
         help="benchmarks: filter step (--core, default), serial link (--serial), onboard "
-             "loop (--stack), loop memory (--loop-memory), team link (--team); combinable",
+             "loop (--stack), loop memory (--loop-memory), team link (--team), fleet "
+             "(--team-scale N); combinable",
         description="Benchmarks.  --core: one filter step (predict + 5 range updates + "
                     "extraction) at 16, 64 and 128 landmarks, beside filterpy's "
                     "ExtendedKalmanFilter doing the same predict and update, and tracemalloc "
@@ -28,6 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                     "Khepera III over a pseudo-terminal.  --stack: the onboard loop against "
                     "the emulated robot.  --loop-memory: tracemalloc over 10 000 daemon loop steps "
                     "(in process, virtual clock).  --team: team-traffic latency over Zenoh on loopback.  "
+                    "--team-scale N: N daemons and mock-world over Zenoh.  "
                     "The modes combine (--serial --stack runs both); none given means --core.",
     )
     p.add_argument("--core", action="store_true", help="filter-step benchmark (default)")

@@ -73,7 +73,7 @@ def register(sub: Any) -> None:
                         help="world TOML file or packaged world name (default: paper)")
     parser.add_argument("--robot", metavar="ID", required=True,
                         help="robot of the world whose start pose is used, e.g. r1")
-    parser.add_argument("--seed", type=non_negative_int, default=0,
+    parser.add_argument("--seed", type=non_negative_int, default=0, metavar="S",
                         help="seed of sensor/motion noise and faults (default: 0)")
     parser.add_argument("--time-scale", type=positive_float, default=1.0, metavar="X",
                         help="emulated seconds per real second (default: 1)")

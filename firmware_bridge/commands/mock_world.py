@@ -51,7 +51,7 @@ def register(sub: Any) -> None:
                    help="world TOML file or packaged world name (default: paper)")
     p.add_argument("--time-scale", type=_positive, default=1.0, metavar="X",
                    help="emulated seconds per real second (default: 1)")
-    p.add_argument("--seed", type=non_negative_int, default=0, help="noise seed (default: 0)")
+    p.add_argument("--seed", type=non_negative_int, default=0, metavar="S", help="noise seed (default: 0)")
     p.add_argument("--team", default="polyslam", metavar="NAME",
                    help="team name (default: polyslam)")
     p.add_argument("--key", type=Path, required=True, metavar="FILE",

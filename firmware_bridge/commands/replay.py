@@ -39,8 +39,9 @@ LOG_DESCRIPTION = ("Replay a step log written by `polyslam run` (<state dir>/ste
 CARMEN_DESCRIPTION = ("Replay a real laser log (CARMEN format) whose corrected poses are the "
                       "ground truth.  The filter sees only noisy odometry made from them and "
                       "the chosen beams, and is scored for ATE, map error (nu, against the "
-                      "cloud of every scan) and NEES.  'map full' counts the scans at which a "
-                      "new landmark was dropped because all L_max landmark slots were taken.")
+                      "cloud of every scan) and NEES.  'map full' counts the new polynomials "
+                      "(own or received) that could not enter the map because all "
+                      "max_landmarks slots (512 in a replay) were taken.")
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -82,6 +82,7 @@ def run(args: argparse.Namespace) -> int:
 
     world = load_world(args.world)
     config = load_config(args.config) if args.config else SlamConfig()
+    args.robot = list(dict.fromkeys(args.robot)) if args.robot else None  # --robot r1 --robot r1
     robot_ids = args.robot or [r.robot_id for r in world.robots]
     if not robot_ids:
         raise UsageError(f"{world.source}: robots: the world has no [[robots]] table to simulate")
