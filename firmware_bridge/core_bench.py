@@ -94,8 +94,9 @@ def _filterpy_pair(slam: PolySlam, rows: tuple, reps: int) -> tuple[float, float
     P_save, x_save = kf.P.copy(), kf.x.copy()
     ekf = slam.ekf
     P0, x0 = ekf.P.copy(), ekf.x.copy()
-    # interleaved, one repetition of each in turn: a load that changes during the run
-    # slows both alike; process CPU time, so a preempted repetition does not count
+    # process CPU time (a preempted repetition does not count; filterpy's dense products
+    # may run on several BLAS threads, all counted).  Not interleaved: BLAS worker threads
+    # spin for a while after filterpy's products and would be charged to ours.
     clock = time.process_time
     t_fp, t_ours, t_update = [], [], []
     for _ in range(reps):
@@ -104,6 +105,8 @@ def _filterpy_pair(slam: PolySlam, rows: tuple, reps: int) -> tuple[float, float
         kf.predict()
         kf.update(z.reshape(k, 1), lambda x: H, lambda x: H @ x)
         t_fp.append(clock() - t0)
+    time.sleep(0.05)  # let those threads go idle
+    for _ in range(reps):
         ekf.P[:], ekf.x[:] = P0, x0
         t0 = clock()
         ekf.predict(0.02, 0.025, slam.config.wheelbase_m, (1e-4, 1e-4), (1e-3, 1e-3, 1e-4))
@@ -206,7 +209,7 @@ def format_core_bench(result: dict) -> str:
                  "extraction; 'step CPU': process CPU time, the other step columns wall time.  "
                  "'update', 'pred+upd': the EKF math alone (CPU); filterpy: its "
                  "ExtendedKalmanFilter doing the same predict + update (same state, Jacobians, "
-                 "rows; dense as its docs write it), interleaved with ours; "
+                 "rows; dense as its docs write it); "
                  "ratio = filterpy / pred+upd.")
     lines.append(f"load average {result['load_average_1min'][0]:.1f} at the start, "
                  f"{result['load_average_1min'][1]:.1f} at the end (1 min)")
