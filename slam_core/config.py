@@ -50,10 +50,10 @@ class SlamConfig:
     """R: neighbour radius for clustering unmapped points."""
     merge_gamma_m: float = 0.35
     """gamma_M: overlap LMS error below which two polynomials are merged."""
-    merge_gate_chi2: float = 6.63
-    """choice: > 0 (default 6.63, chi^2 1 dof 99 %): two overlapping polynomials are merged
-    when gamma^2 <= this x (var c0_a + var c0_b + ||P_pose|| + 2 shape_noise^2), a test of
-    "one boundary" (gamma_M then only bounds the search); 0 = the paper's fixed gamma_M."""
+    merge_gate_chi2: float = 0.0
+    """choice: 0 = the paper's fixed gamma_M; > 0: two overlapping polynomials are merged
+    when gamma^2 <= this x (var c0_a + var c0_b + ||P_pose|| + 2 shape_noise^2), a chi^2
+    test (1 dof) of "one boundary" (gamma_M then only bounds the search)."""
 
     # --- extraction / association (choices)
     merge_min_overlap_m: float = 0.05
