@@ -53,8 +53,8 @@ def test_the_sonar_costs_map_accuracy(r2_runs):
 def test_the_beam_model_beats_the_thin_ray_on_the_sonar(r2_runs):
     """The same seeds with the paper's thin-ray model: every run's map is worse, and the
     pose's NEES on average over the seeds.  Basis (issue 13, r2 alone, docs/algorithm-
-    choices.md): thin ray, seeds 0-29: nu 0.162 m, mu 71; beam model: nu 0.093 m, mu 22
-    (chi2 merge test, the default)."""
+    choices.md): thin ray, seeds 0-29: nu 0.162 m, mu 71; beam model: nu 0.100 m, mu 25
+    (with the opt-in chi2 merge test the thin ray's seed-2 mu falls below the beam's)."""
     beam, ray = r2_runs["paper"], r2_runs["paper, thin ray"]
     for b, r in zip(beam, ray, strict=True):
         assert b.map_error_m < r.map_error_m, (b.seed, b.map_error_m, r.map_error_m)
