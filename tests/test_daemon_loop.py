@@ -339,3 +339,38 @@ def test_status_command(recorded, tmp_path, capsys):
     assert status["session"] == 2 and status["resumed_from_step"] == 20
     assert cli.main(["status", "--state-dir", str(tmp_path)]) == 2
     assert "no status file" in capsys.readouterr().err
+
+
+def test_ranges_read_after_the_encoders_are_mapped_from_the_pose_of_their_time(
+        tmp_path, monkeypatch):
+    """Every command takes 80 ms here (a slow link, retries, a loaded CPU), so the five
+    ranges are read 0.1-0.4 s after the encoders: the daemon carries each step's odometry
+    on to the mean range time and takes it back at the next step.  Over six seeds that
+    maps better than the pose of the encoder reading does, the step log replays it
+    exactly, and no count is lost (the corrections sum to the last step's extrapolation)."""
+    def run(seed: int, compensate: bool) -> tuple[float, Daemon]:
+        if not compensate:
+            monkeypatch.setattr(Daemon, "_to_range_time", lambda self, obs, dl, dr: (0.0, 0.0))
+        cfg = make_config(tmp_path / f"{seed}-{compensate}")
+        register_url_handler()
+        port = serial.serial_for_url(
+            f"k3emu://paper-ideal?robot=r3&clock=virtual&pace=0&seed={seed}&processing_s=0.08",
+            baudrate=115200, timeout=0.2)
+        daemon = make_daemon(cfg, port)
+        assert daemon.run() == "plan finished"
+        monkeypatch.undo()
+        return map_error(daemon.slam, "r3"), daemon
+
+    seeds = range(1, 7)
+    plain = [run(seed, False)[0] for seed in seeds]
+    compensated = []
+    for seed in seeds:
+        nu, daemon = run(seed, True)
+        compensated.append(nu)
+        steps = [r for _, r in read_log(daemon.store.steplog_path).records if r.get("t") == "step"]
+        fixes = np.array([r.get("fix", (0.0, 0.0)) for r in steps])
+        assert np.count_nonzero(fixes.any(axis=1)) > 150  # the robot moved on most steps
+        assert np.allclose(fixes.sum(axis=0), daemon._lag_motion_m, atol=1e-12)
+        result = replay_log(daemon.store.steplog_path)
+        assert result.mismatches == [] and np.array_equal(result.slam.ekf.x, daemon.slam.ekf.x)
+    assert np.mean(compensated) < np.mean(plain), (compensated, plain)

@@ -11,8 +11,11 @@ starts again from a known state:
 
 After any failed call :attr:`RobotLink.needs_bring_up` is set, so the first command the
 robot receives once it answers again is a stop.  Reading the encoders first and the
-ultrasound after means the ranges are up to one read sequence (about 24 ms at 115200 baud)
-younger than the encoder reading the filter predicts with; at 0.05 m/s that is ~1 mm.
+ultrasound after means the ranges are younger than the encoder reading: one read sequence
+(about 24 ms at 115200 baud, ~1 mm at 0.05 m/s), more with retries or a loaded CPU, and a
+time-scaled emulator multiplies it.  Each range carries the time of its exchange
+(:attr:`Observation.ranges_at_s`); the loop moves the step's odometry on to their mean
+time (``Daemon._to_range_time``).
 """
 
 from __future__ import annotations
@@ -53,6 +56,8 @@ class Observation:
     """Middle of the ``R`` exchange (s, loop clock): when the counts were read."""
     counts_window_s: float = 0.0
     """Duration of the ``R`` exchange: the counts were read at some instant inside it."""
+    ranges_at_s: np.ndarray = field(default_factory=lambda: np.full(5, np.nan))
+    """(5,) middle of each ``G,n`` exchange (s, loop clock); ``nan`` where not read."""
 
 
 @dataclass(frozen=True)
@@ -242,7 +247,9 @@ class RobotLink:
         t_counts = self._clock()
         failed = 0
         ranges = np.full(5, np.nan)
+        ranges_at = np.full(5, np.nan)
         for sensor in self.sensors.ultrasound:
+            t_asked = self._clock()
             try:
                 echoes = driver.read_ultrasound(sensor).echoes
             except KheperaError as err:
@@ -251,6 +258,7 @@ class RobotLink:
                 continue
             if echoes:
                 ranges[sensor - 1] = echoes[0].distance_m
+                ranges_at[sensor - 1] = 0.5 * (t_asked + self._clock())
         ir: tuple[float, ...] | None = None
         try:
             ir = driver.read_proximity().distances_m
@@ -259,7 +267,7 @@ class RobotLink:
             failed += 1
         return Observation((enc.left_counts, enc.right_counts), ranges, ir, failed,
                            self._clock() - t0, counts_at_s=0.5 * (t0 + t_counts),
-                           counts_window_s=t_counts - t0)
+                           counts_window_s=t_counts - t0, ranges_at_s=ranges_at)
 
     def command(self, left_mps: float, right_mps: float) -> bool:
         """Set the wheel speeds (clipped to the device maximum); False when it failed."""

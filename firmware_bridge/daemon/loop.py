@@ -197,6 +197,9 @@ class Daemon:
         self._snapshot_failures_in_row = 0
         self._steplog_failures_in_row = 0
         self._after_outage = False
+        self._counts_at_s: float | None = None  # loop clock of the previous step's encoders
+        self._lag_motion_m = (0.0, 0.0)  # wheel motion extrapolated into the previous step
+        self._pose_at_s: float | None = None  # loop clock the step's pose is for
         self._snapshot_error: str | None = None
         self._status_error: str | None = None
         self._timing = {key: RollingStats() for key in
@@ -430,8 +433,9 @@ class Daemon:
             odo.rebase(obs.counts)
             self._record_baseline("counter reset")
         dl, dr = odo.advance(obs.counts)
+        fix = self._to_range_time(obs, dl, dr)
         self._consistent = False
-        rep: StepReport = slam.step(dl, dr, obs.ranges_m)
+        rep: StepReport = slam.step(dl + fix[0], dr + fix[1], obs.ranges_m)
         self._consistent = True
         cmd = self.plan.command(self._plan_row(), obs.ranges_m)
         was_active = self.guard.active
@@ -449,22 +453,48 @@ class Daemon:
         # "enc" and "us" are what the replay uses (exact); the rest is for people
         ir = None if obs.ir_m is None else [
             None if v is None else round(v, 4) for v in finite_or_none(obs.ir_m)]
-        self._record({"t": "step", "k": slam.step_count, "ts": round(time.time(), 3),
-                      "enc": list(obs.counts), "us": finite_or_none(obs.ranges_m), "ir": ir,
-                      "cmd": [cmd.left_mps, cmd.right_mps], "src": cmd.source, "sent": sent,
-                      "io_ms": round(1e3 * io_s, 3), "late_ms": round(1e3 * late_s, 3)})
+        record = {"t": "step", "k": slam.step_count, "ts": round(time.time(), 3),
+                  "enc": list(obs.counts), "us": finite_or_none(obs.ranges_m), "ir": ir,
+                  "cmd": [cmd.left_mps, cmd.right_mps], "src": cmd.source, "sent": sent,
+                  "io_ms": round(1e3 * io_s, 3), "late_ms": round(1e3 * late_s, 3)}
+        if fix != (0.0, 0.0):
+            record["fix"] = list(fix)  # added to the encoder increments (m); the replay does too
+        self._record(record)
         for key, value in (("io", io_s), ("predict", rep.predict_s), ("update", rep.update_s),
                            ("extraction", rep.extraction_s)):
             self._timing[key].add(value)
         if self.team is not None:  # rendezvous traffic, never blocking (poll with timeout 0)
-            # the step's pose is stamped with its encoder reading, for detections' times
-            for record in self.team.service(self.slam, pose_time_s=obs.counts_at_s,
+            # the step's pose is stamped with its time (the ranges'), for detections' times
+            for record in self.team.service(self.slam, pose_time_s=self._pose_at_s,
                                             pose_window_s=obs.counts_window_s).records:
                 self._record(record)
         if slam.step_count % cfg.state.snapshot_every == 0:
             self._snapshot()
         self._check_limits()
         return rep, io_s
+
+    def _to_range_time(self, obs: Observation, dl_m: float, dr_m: float
+                       ) -> tuple[float, float]:
+        """Correction (m, per wheel) that moves the step's odometry from the time of the
+        encoder reading to the mean time of the range readings.
+
+        The ranges are read after the encoders (retries and a loaded CPU make that tens of
+        ms, and a time-scaled emulator multiplies it); the filter places every echo from the
+        step's pose.  So each step drives on, by the step's own wheel rate, to the mean
+        range time, and the next step takes that extrapolation back: the corrections sum to
+        zero and the odometry keeps every count."""
+        previous, self._counts_at_s = self._counts_at_s, obs.counts_at_s
+        carried, ahead = self._lag_motion_m, (0.0, 0.0)
+        read = obs.ranges_at_s[np.isfinite(obs.ranges_at_s)]
+        if (previous is not None and obs.counts_at_s is not None and read.size
+                and obs.counts_at_s > previous):
+            share = max(0.0, float(read.mean()) - obs.counts_at_s) / (obs.counts_at_s - previous)
+            ahead = (dl_m * share, dr_m * share)
+            self._pose_at_s = float(read.mean())
+        else:
+            self._pose_at_s = obs.counts_at_s
+        self._lag_motion_m = ahead
+        return (ahead[0] - carried[0], ahead[1] - carried[1])
 
     def _plan_row(self) -> int:
         """The plan's row for the step just taken: one per period since the start."""
@@ -498,6 +528,7 @@ class Daemon:
         self._steplog_failures_in_row = 0
 
     def _record_baseline(self, reason: str) -> None:
+        self._lag_motion_m = (0.0, 0.0)  # counts re-based: nothing to take back
         assert self.odometry is not None and self.odometry.counts is not None
         self._record({"t": "baseline", "k": self.slam.step_count,
                       "counts": list(self.odometry.counts),

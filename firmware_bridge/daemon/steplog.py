@@ -297,6 +297,8 @@ def replay_log(path: str | Path) -> ReplayResult:
                     raise fail(lineno, f"step {k} follows step {slam.step_count}")
                 new = (int(rec["enc"][0]), int(rec["enc"][1]))
                 dl, dr = wheel_increments(counts, new, mpc)
+                fix = rec.get("fix", (0.0, 0.0))
+                dl, dr = dl + float(fix[0]), dr + float(fix[1])
                 counts = new
                 ranges = np.array([np.nan if v is None else float(v) for v in rec["us"]])
                 slam.step(dl, dr, ranges)
