@@ -37,6 +37,13 @@ pytestmark = pytest.mark.skipif(not hasattr(os, "openpty"), reason="needs pseudo
 
 SCALE = 20
 PERIOD_S = 1.0 / SCALE
+# The two tests that judge the map run at x5: whatever the machine's load delays (a reply,
+# a wake-up, a command at a schedule's switch) is that many times longer in emulated time.
+# The daemon carries the odometry on to the ranges' time at the step's rate, but a command
+# sent late is a true path the plan did not ask for.  At x20 with a CPU-bound process beside
+# it the fault-free run mapped 0.091 m once in 8 (the bound is 0.07); see the closing note.
+MAP_SCALE = 5
+MAP_LOOP = {"period_s": str(1.0 / MAP_SCALE)}
 STOP = b"D,l0,l0"
 WORLD = load_world("paper-ideal")  # the filter's accuracy in the paper's setting
 
@@ -147,8 +154,8 @@ def map_error(slam) -> float:
     return nu
 
 
-def emulator_args(*faults: str) -> list[str]:
-    return ["--world", "paper-ideal", "--robot", "r3", "--time-scale", str(SCALE), "--no-pace",
+def emulator_args(*faults: str, scale: float = SCALE) -> list[str]:
+    return ["--world", "paper-ideal", "--robot", "r3", "--time-scale", str(scale), "--no-pace",
             "--seed", "3", *faults]
 
 
@@ -179,13 +186,13 @@ def notify_socket():
 def test_maps_the_paper_arena_over_a_pty(tmp_path, spawn, notify_socket, capsys):
     start_daemon, start_emulator = spawn
     link = tmp_path / "k3"
-    emulator = start_emulator(emulator_args(), link)
+    emulator = start_emulator(emulator_args(scale=MAP_SCALE), link)
     # no faults are injected: a reply comes late only because the machine is loaded (with a
     # CPU-bound process beside it, 53 of ~600 replies took over 30 ms); 1 s is late for sure
-    config = robot_config(tmp_path, str(link), serial={"timeout_s": "1.0"})
+    config = robot_config(tmp_path, str(link), serial={"timeout_s": "1.0"}, loop=MAP_LOOP)
     messages, address = notify_socket
     daemon = start_daemon(config, env={"NOTIFY_SOCKET": address, "WATCHDOG_USEC": "3000000"})
-    assert daemon.wait(timeout_s=60) == 0, daemon.stderr
+    assert daemon.wait(timeout_s=150) == 0, daemon.stderr  # 40 s of periods
     assert "(plan finished)" in daemon.stderr
 
     cfg, slam, meta = final_state(config)
@@ -229,11 +236,12 @@ def test_injected_faults_are_survived_and_counted(tmp_path, spawn):
     link = tmp_path / "k3"
     emulator = start_emulator(emulator_args(
         "--drop", "0.02", "--corrupt", "0.02", "--garbage", "0.02", "--split", "0.05",
-        "--delay", "0.01", "--delay-ms", "40", "--hangup", "0.005", "--hangup-ms", "100"), link)
+        "--delay", "0.01", "--delay-ms", "40", "--hangup", "0.005", "--hangup-ms", "100",
+        scale=MAP_SCALE), link)
     # only --max-steps ends it (skipped periods move the schedule on: it could end first)
-    config = robot_config(tmp_path, str(link), motion={"at_end": '"stop"'})
+    config = robot_config(tmp_path, str(link), motion={"at_end": '"stop"'}, loop=MAP_LOOP)
     daemon = start_daemon(config, "--max-steps", "100")
-    assert daemon.wait(timeout_s=60) == 0, daemon.stderr
+    assert daemon.wait(timeout_s=120) == 0, daemon.stderr  # 20 s of periods
     emulator.stop()
     hangups = int(emulator.stderr.rsplit("requests, ", 1)[1].split(" hang-ups")[0])
     cfg, slam, meta = final_state(config)
