@@ -342,8 +342,14 @@ def test_hang_up_stops_the_wheels_first_and_reconnects(tmp_path, spawn):
     assert server.hangups == 1
     log = emulator.log
     hang = next(i for i, e in enumerate(log) if e.faults == ("hangup",))
-    # once the device is back: who is it (the same robot?), then the stop before anything else
-    assert [e.command for e in log[hang + 1:hang + 3]] == [b"B", STOP]
+    # once the device is back: who is it (the same robot?) before anything but a stop.  The
+    # stop the daemon sends when it declares the robot lost may reach the device right as it
+    # comes back (the driver reopens the port inside that call; a stop is safe to send to
+    # any robot), so the first commands are [B, STOP] or [STOP, ..., B, STOP] depending on
+    # when the hang-up ends: a race with the machine's load, not something to assert.
+    after = [e.command for e in log[hang + 1:]]
+    first_other = next(i for i, c in enumerate(after) if c != STOP)
+    assert after[first_other:first_other + 2] == [b"B", STOP], after[:6]
     assert any(e.command == b"R" for e in log[hang + 2:])  # then it carried on
     assert log[-1].command == STOP  # and SIGTERM stopped the wheels
     assert status["link"]["missed_periods"] >= 3
