@@ -14,6 +14,7 @@ bounded; the processes are killed at the end whatever happens.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import pickle
 import queue
@@ -56,6 +57,7 @@ class Peer:
             self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
                                          stderr=err, text=True)
         self.events: queue.Queue[dict] = queue.Queue()
+        self._send_lock = threading.Lock()  # commands come from the test and a detector thread
         threading.Thread(target=self._read, daemon=True).start()
 
     def _read(self) -> None:
@@ -63,8 +65,9 @@ class Peer:
             self.events.put(json.loads(line))
 
     def send(self, **cmd) -> None:
-        self.proc.stdin.write(json.dumps(cmd) + "\n")
-        self.proc.stdin.flush()
+        with self._send_lock:
+            self.proc.stdin.write(json.dumps(cmd) + "\n")
+            self.proc.stdin.flush()
 
     def wait(self, event: str, timeout_s: float = WAIT_S, **match) -> dict:
         deadline = time.monotonic() + timeout_s
@@ -101,6 +104,33 @@ class Peer:
         if self.proc.poll() is None:
             self.proc.kill()
         self.proc.wait(timeout=5)
+
+
+@contextlib.contextmanager
+def detecting(*pairs: tuple[Peer, object], period_s: float = 0.1):
+    """Each peer sees its detection every ``period_s`` while the block runs, as a detector
+    that sees the other robot does every frame.  One detection each would leave the pairing
+    to a single 1-2 s window (``detection_max_age_s``, ``hello_max_age_s``), which a loaded
+    machine can miss between the two processes; then nothing happens and the wait times out."""
+    done = threading.Event()
+
+    def run() -> None:
+        while not done.is_set():
+            for peer, det in pairs:
+                if peer.proc.poll() is None:
+                    try:
+                        peer.detect(det)
+                    except (BrokenPipeError, ValueError):  # killed meanwhile, pipe closed
+                        pass
+            done.wait(period_s)
+
+    thread = threading.Thread(target=run, daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        done.set()
+        thread.join(timeout=5)
 
 
 @pytest.fixture(scope="module")
@@ -166,11 +196,11 @@ def test_a_peer_killed_mid_exchange_leaves_the_map_unchanged(team):
     fr = team["fr"]
     before = team["ready"]["A"]["digest"]
     dets = fr.detections()
-    c.detect(dets[fr.l].__class__(**{**dets[fr.l].__dict__, "robot": "r9"}))
-    a.detect(dets[fr.j].__class__(**{**dets[fr.j].__dict__, "peer": "r9"}))
     # A sent its delta and C acknowledged it: the exchange is half done
-    st = a.poll_status(lambda st: (st["status"]["peers"].get("r9", {}).get("rendezvous") or {})
-                       .get("entries_sent", 0) > 0)
+    with detecting((c, dets[fr.l].__class__(**{**dets[fr.l].__dict__, "robot": "r9"})),
+                   (a, dets[fr.j].__class__(**{**dets[fr.j].__dict__, "peer": "r9"}))):
+        st = a.poll_status(lambda st: (st["status"]["peers"].get("r9", {}).get("rendezvous")
+                                       or {}).get("entries_sent", 0) > 0)
     assert st["status"]["open_sessions"] == ["r9"]
     assert st["digest"] == before
     c.kill()
@@ -185,9 +215,8 @@ def test_two_processes_exchange_authenticated_maps_like_team_simulation(team):
     a, b = team["peers"]["A"], team["peers"]["B"]
     fr = team["fr"]
     dets = fr.detections()
-    a.detect(dets[fr.j])
-    b.detect(dets[fr.l])
-    ended = {p.robot: p.wait("ended", peer=peer) for p, peer in ((a, fr.l), (b, fr.j))}
+    with detecting((a, dets[fr.j]), (b, dets[fr.l])):
+        ended = {p.robot: p.wait("ended", peer=peer) for p, peer in ((a, fr.l), (b, fr.j))}
     for rid, end in ended.items():
         assert end["outcome"] == "completed" and end["applied"] and end["acked"]
         after = fr.after[rid]
@@ -205,9 +234,9 @@ def test_a_process_with_the_wrong_key_is_ignored_and_counted(team):
     fr = team["fr"]
     before = a.status()
     dets = fr.detections()
-    d.detect(dets[fr.l].__class__(**{**dets[fr.l].__dict__, "robot": "r4"}))
-    st = a.poll_status(lambda st: st["status"]["counters"]["dropped_bad_tag"]
-                       > before["status"]["counters"]["dropped_bad_tag"])
+    with detecting((d, dets[fr.l].__class__(**{**dets[fr.l].__dict__, "robot": "r4"}))):
+        st = a.poll_status(lambda st: st["status"]["counters"]["dropped_bad_tag"]
+                           > before["status"]["counters"]["dropped_bad_tag"])
     assert "r4" not in st["status"]["peers"]
     assert st["status"]["counters"]["accepted"] == before["status"]["counters"]["accepted"]
     assert st["digest"] == before["digest"]
