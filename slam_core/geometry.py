@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Generator
+from typing import TypeVar
 
 import numpy as np
+
+T = TypeVar("T")
 
 
 def wrap_angle(angle_rad: float | np.ndarray) -> float | np.ndarray:
@@ -72,3 +76,29 @@ def nearest_points(reference: np.ndarray, query: np.ndarray, block_elements: int
         d2 += np.square(block[:, None, 1] - ref[None, :, 1])
         index[start:start + rows] = np.argmin(d2, axis=1)
     return np.hypot(*(q - ref[index]).T), index
+
+
+def nearest_points_stepwise(reference: np.ndarray, query: np.ndarray,
+                            block_pairs: int = 1 << 17
+                            ) -> Generator[None, None, tuple[np.ndarray, np.ndarray]]:
+    """:func:`nearest_points` in units of about ``block_pairs`` point pairs: yields after
+    each block of queries, returns what :func:`nearest_points` returns (the same values)."""
+    q = np.asarray(query, float)
+    rows = max(1, block_pairs // max(len(reference), 1))
+    if len(q) <= rows:
+        return nearest_points(reference, q)
+    dist, index = np.empty(len(q)), np.empty(len(q), np.intp)
+    for start in range(0, len(q), rows):
+        dist[start:start + rows], index[start:start + rows] = nearest_points(
+            reference, q[start:start + rows])
+        yield
+    return dist, index
+
+
+def run_to_end(steps: Generator[None, None, T]) -> T:
+    """Drive a stepwise computation (a generator yielding ``None``) to its return value."""
+    while True:
+        try:
+            next(steps)
+        except StopIteration as done:
+            return done.value

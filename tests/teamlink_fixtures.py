@@ -105,3 +105,21 @@ def same_map(a: PolySlam, b: PolySlam, rtol: float = 1e-6, atol: float = 1e-9) -
             and np.allclose(a.ekf.x, b.ekf.x, rtol=rtol, atol=atol)
             and np.allclose(a.ekf.P, b.ekf.P, rtol=rtol, atol=atol)
             and np.allclose(la.shape[:la.count], lb.shape[:lb.count], rtol=rtol, atol=atol))
+
+
+def integrating(hooks) -> bool:
+    """A MapDelta is being integrated by one of ``hooks`` (TeamHooks by robot)."""
+    return any(s.job is not None for h in hooks.values() for s in h.rendezvous.sessions.values())
+
+
+def pump(hooks, slams, now: float = 0.0, rounds: int = 4) -> dict[str, list]:
+    """``rounds`` service calls per robot, and more while a MapDelta is being integrated
+    (a slice per call) and until its Ack is delivered; the sessions ended, by robot."""
+    ended: dict[str, list] = {r: [] for r in hooks}
+    i = quiet = 0
+    while (i < rounds or quiet < 3) and i < 2000:
+        for r, hook in hooks.items():
+            ended[r] += hook.service(slams[r], now + 0.001 * i).ended
+        quiet = 0 if integrating(hooks) else quiet + 1
+        i += 1
+    return ended

@@ -11,7 +11,7 @@ from collections import Counter
 
 import numpy as np
 import pytest
-from teamlink_fixtures import KEY, config, first_rendezvous, same_map
+from teamlink_fixtures import KEY, config, first_rendezvous, pump, same_map
 
 from firmware_bridge.daemon.status import format_status
 from firmware_bridge.teamlink.config import Topic
@@ -132,11 +132,7 @@ def forging_team(forged: tuple[wire.PolyEntry, ...], *, screen: DeltaScreen | No
 def rendezvous_once(fr, hooks, slams, now: float) -> dict[str, list]:
     for r, det in fr.detections().items():
         hooks[r].local_detection(det)
-    ended: dict[str, list] = {r: [] for r in hooks}
-    for i in range(4):
-        for r, hook in hooks.items():
-            ended[r] += hook.service(slams[r], now + 0.01 * i).ended
-    return ended
+    return pump(hooks, slams, now)
 
 
 def test_forged_entries_are_dropped_counted_and_the_genuine_delta_still_merges():

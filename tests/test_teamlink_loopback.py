@@ -7,9 +7,8 @@ import copy
 import time
 
 import pytest
-from teamlink_fixtures import KEY, config, first_rendezvous, same_map
+from teamlink_fixtures import KEY, config, first_rendezvous, pump, same_map
 
-from firmware_bridge.teamlink import rendezvous as rendezvous_module
 from firmware_bridge.teamlink.config import Topic
 from firmware_bridge.teamlink.daemon_hook import TeamHook
 from firmware_bridge.teamlink.detection import PeerDetection
@@ -27,6 +26,7 @@ from firmware_bridge.teamlink.rendezvous import (
     slam_digest,
 )
 from firmware_bridge.teamlink.transport import make_transport
+from slam_core.team import exchange as exchange_module
 from slam_core.team import wire
 
 _OPENED: list[TeamLink] = []
@@ -163,14 +163,6 @@ def confirmed_count(slam) -> int:
     return int(slam.landmarks.confirmed[: slam.landmarks.count].sum())
 
 
-def pump(hooks, slams, now: float, rounds: int = 4) -> dict[str, list]:
-    ended: dict[str, list] = {r: [] for r in hooks}
-    for i in range(rounds):
-        for r, hook in hooks.items():
-            ended[r] += hook.service(slams[r], now + 0.01 * i).ended
-    return ended
-
-
 def test_loopback_rendezvous_gives_the_team_simulation_result():
     fr, net, hooks, slams = team_of_two()
     for r, det in fr.detections().items():
@@ -220,7 +212,13 @@ def test_a_delta_that_overtakes_the_peer_hello_waits_for_it():
     assert rdv[fr.j].on_message(slams[fr.j], wire.decode(wire.encode(delta_l)), 0.2) == []
     assert slam_digest(slams[fr.j]) == slam_digest(fr.before[fr.j])
     out = rdv[fr.j].on_message(slams[fr.j], wire.decode(wire.encode(hello_l)), 0.3)
-    assert [o.topic for o in out] == [Topic.DELTA, Topic.ACK]
+    assert [o.topic for o in out] == [Topic.DELTA]  # l's delta: integrated a slice a call
+    calls = 0
+    while not out[1:]:
+        assert slam_digest(slams[fr.j]) == slam_digest(fr.before[fr.j])  # until the apply
+        out += rdv[fr.j].work(slams[fr.j], 0.3)
+        calls += 1
+    assert [o.topic for o in out] == [Topic.DELTA, Topic.ACK] and calls > 1
     assert same_map(slams[fr.j], fr.after[fr.j])
 
 
@@ -261,26 +259,33 @@ def test_a_peer_that_stalls_times_out_and_leaves_the_map_unchanged():
     assert seen_at(5.2).sent == 1
 
 
-def test_an_integration_that_fails_halfway_leaves_no_half_merged_map(monkeypatch):
+@pytest.mark.parametrize("stage", ["apply", "preparation"])
+def test_an_integration_that_fails_halfway_leaves_no_half_merged_map(monkeypatch, stage):
     fr, net, hooks, slams = team_of_two()
     digest = slam_digest(slams[fr.j])
-    real = rendezvous_module.integrate_map_delta
+    calls = []
 
-    def fails_after_merging(slam, delta, *args, **kwargs):
-        half = wire.MapDelta(sender_id=delta.sender_id, seq=delta.seq,
-                             rendezvous_id=delta.rendezvous_id,
-                             entries=delta.entries[: len(delta.entries) // 2], removed=())
-        real(slam, half, *args, **kwargs)  # the map (the copy) is half merged now
+    def fuse_then_fail(slam, *args, **kwargs):
+        exchange_module.fuse.__wrapped__(slam, *args, **kwargs)  # the copy is merged now
         raise FloatingPointError("simulated failure in the middle of the merge")
 
-    monkeypatch.setattr(rendezvous_module, "integrate_map_delta", fails_after_merging)
+    def fit_then_fail(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:  # some entries prepared, a slice or more in
+            raise FloatingPointError("simulated failure in the middle of the preparation")
+        return (yield from exchange_module.fit_polyline_stepwise.__wrapped__(*args, **kwargs))
+
+    name, fake = ("fuse", fuse_then_fail) if stage == "apply" else ("fit_polyline_stepwise",
+                                                                     fit_then_fail)
+    fake.__wrapped__ = getattr(exchange_module, name)
+    monkeypatch.setattr(exchange_module, name, fake)
     for r, det in fr.detections().items():
         hooks[r].local_detection(det)
     ended = pump(hooks, slams, now=0.0)
     assert [e.outcome for e in ended[fr.j]] == [INTEGRATION_FAILED]
     assert slam_digest(slams[fr.j]) == digest
-    acks = [r for r in net.puts() if "/ack/" in r.key]
-    assert acks == []  # nothing acknowledged: both ledgers resend everything next time
+    acks = [r for r in net.puts() if f"{fr.j}/ack/" in r.key]
+    assert acks == []  # nothing acknowledged: l's ledger resends everything next time
 
 
 def test_a_wrong_team_key_on_the_loopback_network_is_ignored():

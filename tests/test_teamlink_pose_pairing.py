@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 import pytest
-from teamlink_fixtures import KEY, first_rendezvous, same_map
+from teamlink_fixtures import KEY, first_rendezvous, pump, same_map
 from test_teamlink_loopback import _close_links, link  # noqa: F401  (closes the links)
 
 from firmware_bridge.teamlink.daemon_hook import TeamHook
@@ -56,14 +56,6 @@ def turned(pose: np.ndarray, angle_rad: float) -> np.ndarray:
     out = pose.copy()
     out[2] = wrap_angle(out[2] + angle_rad)
     return out
-
-
-def pump(hooks, slams, rounds: int = 4) -> dict[str, list]:
-    ended: dict[str, list] = {r: [] for r in hooks}
-    for i in range(rounds):
-        for r, hook in hooks.items():
-            ended[r] += hook.service(slams[r], 0.01 * i).ended
-    return ended
 
 
 def fill(fr, hooks, slams, turn_rad: float = TURN) -> None:

@@ -14,8 +14,10 @@
 :meth:`TeamHook.service` drains what the link verified since the last period (detections
 of teammates, Hellos, MapDeltas, Acks, presence changes), runs the rendezvous state machine
 (:mod:`firmware_bridge.teamlink.rendezvous`) on the caller's thread -- the only thread that
-touches the filter -- and sends what it answers.  A received MapDelta is merged inside that
-call, all or nothing; ``slam`` is updated in place, so the caller's reference stays valid.
+touches the filter -- and sends what it answers.  A received MapDelta is integrated over
+the following calls, a bounded slice of CPU each (``RendezvousConfig.integration_slice_s``),
+and merged in one of them, all or nothing; ``slam`` is updated in place, so the caller's
+reference stays valid.
 
 Detections and the pose of their time: every service call records the step's pose with its
 time (``pose_time_s``, the caller's monotonic clock, kept on the wall clock detections are
@@ -195,6 +197,7 @@ class TeamHook:
             else:
                 sent += self._send(self._handle(slam, item, now))
         self.detections.waiting = len(self._waiting)
+        sent += self._send(rdv.work(slam, now))  # received MapDeltas, a slice per period
         rdv.tick(now)
         ended = tuple(rdv.take_ended())
         self.merges += sum(e.delta_applied for e in ended)
@@ -300,4 +303,5 @@ class TeamHook:
                 "created": rep.created if rep else 0,
                 "duration_ms": round(1e3 * (end.ended_s - end.started_s), 3),
                 "copy_ms": round(1e3 * end.copy_s, 3),
-                "integrate_ms": round(1e3 * end.integrate_s, 3), **timing}
+                "integrate_ms": round(1e3 * end.integrate_s, 3),
+                "integrate_calls": end.integrate_calls, **timing}

@@ -9,17 +9,23 @@ messages.  Per peer P, one session at a time::
     ┌────────────────────── session open: own Hello sent ─────────────────────────┐
     │  P's Hello arrives     -> send MapDelta (new/changed since the last Ack of P),│
     │                           taken before our map changes                      │
-    │  P's MapDelta answering our Hello -> integrate it into a deep copy of the    │
-    │                           filter; on success swap the copy in, send Ack      │
+    │  P's MapDelta answering our Hello -> screened, integrated (over several      │
+    │                           periods, see below), applied at once; send Ack     │
     │  P's Ack of our MapDelta -> ledger updated (those polynomials count as sent) │
     └── both done: "completed"      timeout / P's liveliness token gone: aborted ──┘
 
-Atomicity: a received MapDelta is the unit.  It is integrated in one call, into a copy,
-and the copy replaces the filter's state only when the whole delta went in; until then
-the map is exactly what it was.  A peer that vanishes or stalls before its MapDelta is
-complete therefore leaves the map untouched, and an exception inside the integration
-(a bug, a numerical failure) does too.  Our own delta counts as delivered only on P's Ack;
-otherwise it is sent again at the next rendezvous.
+Atomicity: a received MapDelta is the unit.  Its integration is prepared in bounded
+units of work (:class:`slam_core.team.exchange.DeltaIntegration`: per entry its chain,
+overlaps and refit; the alignment), about ``integration_slice_s`` of CPU per
+:meth:`Rendezvous.work` call (one per control period), reading the live filter; then, in
+a call of its own, it is applied to a deep copy of the filter and the copy replaces the
+filter's state.  Until then the map is exactly what it was.  A peer that vanishes, stalls
+or starts over before its MapDelta is applied therefore leaves the map untouched (the
+prepared work is thrown away), and an exception inside the integration (a bug, a
+numerical failure) does too.  Our own delta counts as delivered only on P's Ack, sent
+after the apply; otherwise it is sent again at the next rendezvous.  Once both deltas are
+out, a session waits ``integration_timeout_s`` (not ``timeout_s``) for the two
+integrations and the Ack.
 
 The caller feeds events and sends what comes back (:class:`Outgoing`); time is passed in
 (``now_s``, monotonic seconds), so tests need no sleeps.
@@ -46,6 +52,7 @@ import hashlib
 import logging
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -58,9 +65,9 @@ from slam_core.slam import PolySlam
 from slam_core.team import wire
 from slam_core.team.bounds import DeltaBounds
 from slam_core.team.exchange import (
+    DeltaIntegration,
     IntegrationReport,
     PeerLedger,
-    integrate_map_delta,
     map_delta_entries,
     mark_sent,
 )
@@ -96,7 +103,20 @@ class RendezvousConfig:
     max_sag_m: float = 0.005
     align: bool = True
     trim_covered: bool = True
-    """Passed to :func:`slam_core.team.exchange.integrate_map_delta`."""
+    """Passed to :class:`slam_core.team.exchange.DeltaIntegration`."""
+    integration_slice_s: float | None = 0.003
+    """This thread's CPU time spent per :meth:`Rendezvous.work` call preparing received
+    MapDeltas (at least one unit of work; the apply gets a call of its own).  ``None``: a
+    delta is integrated whole in the call it arrives in."""
+    integration_timeout_s: float = 300.0
+    """A session whose peer's MapDelta arrived ends this long after it (integration not
+    applied or Ack missing: aborted as a timeout)."""
+
+    def __post_init__(self) -> None:
+        if self.integration_slice_s is not None and not self.integration_slice_s > 0:
+            raise ValueError("integration_slice_s must be > 0 or None")
+        if not self.integration_timeout_s > 0:
+            raise ValueError("integration_timeout_s must be > 0")
 
 
 @dataclass(frozen=True)
@@ -141,15 +161,18 @@ class SessionEnd:
     """The peer acknowledged ours."""
     report: IntegrationReport | None
     copy_s: float
-    """Time to deep-copy the filter before integrating (s)."""
+    """Time to deep-copy the filter before applying the delta (s)."""
     integrate_s: float
-    """Time to integrate the delta into the copy (s)."""
+    """Time spent preparing and applying the delta, summed over its calls (s)."""
     transform: FrameTransform | None = None
     """The rendezvous transform from the detections (before any alignment), when made."""
     pair_dt_s: float | None = None
     """Our detection's time minus the peer's (the two paired in :attr:`transform`)."""
     pose_gap_s: float | None = None
     """Period our pose was interpolated across (0: a step's own pose)."""
+    integrate_calls: int = 0
+    """:meth:`Rendezvous.work` calls the integration was spread over (the apply's
+    included; 0: integrated whole when it arrived, or nothing to integrate)."""
 
 
 @dataclass(frozen=True)
@@ -187,6 +210,13 @@ class _Session:
     transform: FrameTransform | None = None
     pair_dt_s: float | None = None
     pose_gap_s: float | None = None
+    job: DeltaIntegration | None = None
+    """The peer's accepted MapDelta being integrated (not yet applied)."""
+    delta_at_s: float | None = None
+    """When the peer's MapDelta was accepted."""
+    integrate_calls: int = 0
+    refused: tuple[int, ...] = ()
+    """Landmark ids of the peer's delta dropped by the screening."""
 
 
 def adopt(slam: PolySlam, trial: PolySlam) -> None:
@@ -224,9 +254,12 @@ class Rendezvous:
     """
 
     def __init__(self, robot_id: str, config: RendezvousConfig | None = None,
-                 screen: DeltaScreen | None = None) -> None:
+                 screen: DeltaScreen | None = None,
+                 cpu_clock: Callable[[], float] = time.thread_time) -> None:
         self.robot_id = robot_id
         self.config = config or RendezvousConfig()
+        self.cpu_clock = cpu_clock
+        """What ``integration_slice_s`` is measured on (this thread's CPU time)."""
         self.screen = screen or DeltaScreen(DeltaBounds(sag_m=self.config.max_sag_m))
         """Plausibility bounds applied to every delta before integration; mutes."""
         self.sessions: dict[str, _Session] = {}
@@ -299,12 +332,36 @@ class Rendezvous:
 
     def tick(self, now_s: float) -> None:
         """Abort sessions past their timeout; forget expired Hellos."""
+        cfg = self.config
         for session in list(self.sessions.values()):
-            if now_s - session.started_s > self.config.timeout_s:
+            if session.delta_at_s is None:
+                late = now_s - session.started_s > cfg.timeout_s
+            else:
+                late = now_s - session.delta_at_s > cfg.integration_timeout_s
+            if late:
                 self._end(session, TIMEOUT, now_s)
         for peer, (_, at) in list(self._pending_hello.items()):
             if now_s - at > self.config.hello_max_age_s:
                 del self._pending_hello[peer]
+
+    def work(self, slam: PolySlam, now_s: float) -> list[Outgoing]:
+        """Advance the integrations of accepted MapDeltas: units of preparation until
+        ``integration_slice_s`` of :attr:`cpu_clock` is spent, at least one; or, when one
+        is prepared, its apply and nothing else.  Returns the Acks."""
+        busy = [s for s in self.sessions.values() if s.job is not None]
+        for session in busy:
+            if session.job is not None and session.job.done:
+                session.integrate_calls += 1
+                return self._finish(slam, session, now_s)
+        budget, clock = self.config.integration_slice_s or 0.0, self.cpu_clock
+        start = clock()
+        for session in busy:
+            session.integrate_calls += 1
+            if not self._prepare(session, now_s, lambda: clock() - start < budget):
+                continue
+            if clock() - start >= budget:
+                break
+        return []
 
     def take_ended(self) -> list[SessionEnd]:
         """Sessions ended since the last call."""
@@ -393,11 +450,16 @@ class Rendezvous:
 
     def _apply(self, slam: PolySlam, session: _Session, delta: wire.MapDelta,
                now_s: float) -> list[Outgoing]:
-        """Integrate ``delta`` all or nothing; Ack it on success."""
+        """Screen ``delta`` and start its integration (all or nothing); integrated whole
+        now without ``integration_slice_s``, else over the next :meth:`work` calls."""
         cfg, theirs = self.config, session.peer_hello
         assert theirs is not None
         session.pending_delta = None
-        delta = self.screen.screen(session.peer, delta, theirs.pose, now_s)
+        screened = self.screen.screen(session.peer, delta, theirs.pose, now_s)
+        kept = {e.landmark_id for e in screened.entries}
+        session.refused = tuple(e.landmark_id for e in delta.entries
+                                if e.landmark_id not in kept)
+        delta = screened
         # our detection nearest to the peer's: both robots' poses at (nearly) one instant
         own = self._nearest(session.peer, theirs.time_s) or session.sighting
         det = own.detection
@@ -408,10 +470,6 @@ class Rendezvous:
         # Covariance of (d, alpha_jl, alpha_lj): our range and bearing, the peer's bearing
         detection_cov = np.diag([det.range_std_m**2, det.bearing_std_rad**2,
                                  theirs.bearing_std_rad**2])
-        t0 = time.perf_counter()
-        # nothing (left after the screening) to integrate: the map stays as it is, uncopied
-        trial = copy.deepcopy(slam) if delta.entries else slam
-        t1 = time.perf_counter()
         try:
             transform = frame_transform(
                 own.at.pose, np.array(theirs.pose), range_m, bearing_rad,
@@ -419,28 +477,65 @@ class Rendezvous:
             session.transform = transform
             peer_cov = fold_into_peer_cov(transform, theirs.pose_cov_matrix(),
                                           own.at.interp_cov)
-            if delta.entries:
-                report = integrate_map_delta(trial, delta, transform, peer_cov,
-                                             detection_cov, max_sag_m=cfg.max_sag_m,
-                                             align=cfg.align, trim_covered=cfg.trim_covered,
-                                             receiver_id=self.robot_id)
-            else:
-                report = IntegrationReport(received=0)
-        except Exception as err:  # the map stays as it was: trial is thrown away
-            log.warning("%s: integrating the MapDelta of %s failed, map unchanged: %r",
-                        self.robot_id, session.peer, err)
-            self._end(session, INTEGRATION_FAILED, now_s)
+        except Exception as err:
+            return self._failed(session, err, now_s)
+        session.delta_at_s = now_s
+        session.job = DeltaIntegration(
+            slam, delta, transform, peer_cov, detection_cov, max_sag_m=cfg.max_sag_m,
+            align=cfg.align, trim_covered=cfg.trim_covered, receiver_id=self.robot_id)
+        if delta.entries and cfg.integration_slice_s is not None:
             return []
+        # nothing (left after the screening) to integrate, or no slicing: at once
+        if not self._prepare(session, now_s, lambda: True):
+            return []
+        return self._finish(slam, session, now_s)
+
+    def _prepare(self, session: _Session, now_s: float, more: Callable[[], bool]) -> bool:
+        """Units of ``session``'s preparation while ``more()`` (at least one); False when
+        the integration failed (session ended)."""
+        job = session.job
+        assert job is not None
+        try:
+            while True:
+                t0 = time.perf_counter()
+                going = job.step()
+                session.integrate_s += time.perf_counter() - t0
+                if not going or not more():
+                    return True
+        except Exception as err:  # the map stays as it was: the work is thrown away
+            self._failed(session, err, now_s)
+            return False
+
+    def _finish(self, slam: PolySlam, session: _Session, now_s: float) -> list[Outgoing]:
+        """Apply ``session``'s prepared delta to a copy, swap it in, Ack it."""
+        job = session.job
+        assert job is not None
+        session.job = None
+        t0 = time.perf_counter()
+        # nothing (left after the screening) to integrate: the map stays as it is, uncopied
+        trial = copy.deepcopy(slam) if job.delta.entries else slam
+        t1 = time.perf_counter()
+        try:
+            report = job.apply(trial)
+        except Exception as err:  # the map stays as it was: trial is thrown away
+            return self._failed(session, err, now_s)
         t2 = time.perf_counter()
         adopt(slam, trial)
         session.applied, session.report = True, report
-        session.copy_s, session.integrate_s = t1 - t0, t2 - t1
-        self._stats(session.peer).entries_received += len(delta.entries)
-        ack = wire.Ack(sender_id=self.robot_id, acked_seq=delta.seq,
+        session.copy_s, session.integrate_s = t1 - t0, session.integrate_s + t2 - t1
+        self._stats(session.peer).entries_received += len(job.delta.entries)
+        ack = wire.Ack(sender_id=self.robot_id, acked_seq=job.delta.seq,
                        applied=min(report.received, wire.MAX_APPLIED))
         out = [self._emit(Outgoing(Topic.ACK, session.peer, ack))]
         self._maybe_done(session, now_s)
         return out
+
+    def _failed(self, session: _Session, err: Exception, now_s: float) -> list[Outgoing]:
+        log.warning("%s: integrating the MapDelta of %s failed, map unchanged: %r",
+                    self.robot_id, session.peer, err)
+        session.job = None
+        self._end(session, INTEGRATION_FAILED, now_s)
+        return []
 
     def _on_ack(self, ack: wire.Ack, now_s: float) -> list[Outgoing]:
         session = self.sessions.get(ack.sender_id)
@@ -476,7 +571,8 @@ class Rendezvous:
             delta_applied=session.applied, delta_acked=session.acked, report=session.report,
             copy_s=session.copy_s, integrate_s=session.integrate_s,
             transform=session.transform, pair_dt_s=session.pair_dt_s,
-            pose_gap_s=session.pose_gap_s))
+            pose_gap_s=session.pose_gap_s,
+            integrate_calls=session.integrate_calls if session.applied else 0))
 
     def _stats(self, peer: str) -> PeerStats:
         return self.stats.setdefault(peer, PeerStats())

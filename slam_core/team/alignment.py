@@ -28,12 +28,13 @@ used, so our map is not counted twice.
 from __future__ import annotations
 
 import math
+from collections.abc import Generator
 from dataclasses import dataclass, replace
 
 import numpy as np
 
-from slam_core.geometry import nearest_points, wrap_angle
-from slam_core.polynomial import polyder
+from slam_core.geometry import nearest_points, run_to_end, wrap_angle
+from slam_core.polynomial import polyder, sample_curve
 from slam_core.slam import PolySlam
 from slam_core.team.transform import FrameTransform
 
@@ -59,14 +60,29 @@ def own_map_samples(slam: PolySlam, spacing_m: float = 0.02
                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Points along every landmark of ``slam``, the unit normals there and the landmark
     slot of each point: (N, 2), (N, 2), (N,) int."""
+    return run_to_end(own_map_samples_stepwise(slam, spacing_m))
+
+
+def own_map_samples_stepwise(slam: PolySlam, spacing_m: float = 0.02, per_unit: int = 16
+                             ) -> Generator[None, None,
+                                            tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """:func:`own_map_samples` in units of ``per_unit`` landmarks, of the map as it is at
+    the first step (copied then: ``slam`` may change between the steps)."""
     pts, normals, slots = [], [], []
     lm = slam.landmarks
-    for slot in range(lm.count):
-        lo, hi = lm.domain[slot]
+    count = lm.count
+    axes, xi_refs = lm.axis[:count].copy(), lm.xi_ref[:count].copy()
+    shapes, domains = lm.shape[:count].copy(), lm.domain[:count].copy()
+    c0s = slam.ekf.x[3:3 + count].copy()
+    for slot in range(count):
+        if slot and slot % per_unit == 0:
+            yield
+        lo, hi = domains[slot]
         n = max(2, int(np.ceil((hi - lo) / spacing_m)) + 1)
-        curve = lm.curve_points(slot, slam.ekf.x[3 + slot], n)
-        axis = int(lm.axis[slot])
-        slope = polyder(lm.shape[slot], curve[:, axis] - lm.xi_ref[slot])
+        axis = int(axes[slot])
+        curve = sample_curve(axis, float(xi_refs[slot]), shapes[slot], float(c0s[slot]),
+                             (lo, hi), n)
+        slope = polyder(shapes[slot], curve[:, axis] - xi_refs[slot])
         tangent = np.empty((n, 2))
         tangent[:, axis], tangent[:, 1 - axis] = 1.0, slope
         tangent /= np.linalg.norm(tangent, axis=1, keepdims=True)

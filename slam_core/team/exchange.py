@@ -32,12 +32,12 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from slam_core.geometry import nearest_points
+from slam_core.geometry import nearest_points, nearest_points_stepwise
 from slam_core.polynomial import PolyFit
 from slam_core.slam import PolySlam
-from slam_core.team.alignment import AlignmentReport, align_maps, own_map_samples
+from slam_core.team.alignment import AlignmentReport, align_maps, own_map_samples_stepwise
 from slam_core.team.fusion import NewCurve, Overlap, fuse, overlap_offset
-from slam_core.team.polyline import fit_polyline, polynomial_to_polyline
+from slam_core.team.polyline import fit_polyline_stepwise, polynomial_to_polyline
 from slam_core.team.transform import FrameTransform
 from slam_core.team.wire import MAX_ORIGINS_PER_ENTRY, MapDelta, PolyEntry
 
@@ -123,6 +123,9 @@ class IntegrationReport:
     """New pieces not inserted: their curve does not run along one of ours within
     ``new_verified_m`` (the overlap that would vouch for it)."""
     alignment: AlignmentReport | None = None
+    stale: int = 0
+    """Overlaps with a landmark that was removed between the preparation and the apply
+    (:class:`DeltaIntegration`)."""
     transform_pose: np.ndarray | None = None
     """(3,) posterior mean of the rendezvous transform after the fused overlaps."""
     transform_cov: np.ndarray | None = None
@@ -136,8 +139,12 @@ def _chain(entry: PolyEntry, max_sag_m: float) -> np.ndarray:
 
 
 def uncovered_pieces(chain: np.ndarray, own_points: np.ndarray, cover_m: float = 0.1,
-                     overlap_m: float = 0.2, min_length_m: float = 0.15) -> list[np.ndarray]:
+                     overlap_m: float = 0.2, min_length_m: float = 0.15,
+                     dist: np.ndarray | None = None) -> list[np.ndarray]:
     """The parts of ``chain`` (K, 2) farther than ``cover_m`` from our own map.
+
+    ``dist``: the distances of ``chain``'s points every 2 cm (``_densify_chain``) to
+    ``own_points``, when the caller has them.
 
     Choice (not in the paper): where our own map already covers a boundary, our own
     observations are better than a teammate's seen through the rendezvous transform, so
@@ -147,7 +154,8 @@ def uncovered_pieces(chain: np.ndarray, own_points: np.ndarray, cover_m: float =
     pts = _densify_chain(chain, 0.02)
     if not len(own_points):
         return [chain]
-    dist, _ = nearest_points(own_points, pts)
+    if dist is None:
+        dist, _ = nearest_points(own_points, pts)
     free = dist > cover_m
     if free.all():
         return [chain]
@@ -205,28 +213,6 @@ def to_sender_frame(transform: FrameTransform, points_j: np.ndarray) -> np.ndarr
 def transform_inverse_point(transform: FrameTransform, point_j: np.ndarray) -> np.ndarray:
     """The point of R_l,0 that ``transform`` maps onto ``point_j`` (2,)."""
     return to_sender_frame(transform, np.asarray(point_j, float)[None, :])[0]
-
-
-def _overlaps(slam: PolySlam, entry: PolyEntry, chain_j: np.ndarray,
-              transform: FrameTransform, own: np.ndarray, own_slots: np.ndarray,
-              match_own: bool, cover_m: float, min_points: int, misfit_floor_m: float,
-              heading_var: float) -> list[Overlap]:
-    """Overlaps of one received chain (in j's frame) with the receiver's landmarks."""
-    if not match_own:
-        return []
-    pts = _densify_chain(chain_j, 0.02)
-    dist, idx = nearest_points(own, pts)
-    covered = dist <= cover_m
-    out = []
-    for slot in np.unique(own_slots[idx[covered]]):
-        mine = covered & (own_slots[idx] == slot)
-        if np.count_nonzero(mine) < min_points:
-            continue
-        ov = overlap_offset(slam, int(slot), pts[mine], to_sender_frame(transform, pts[mine]),
-                            transform, entry.axis, entry.c0_var, misfit_floor_m, heading_var)
-        if ov is not None:
-            out.append(ov)
-    return out
 
 
 def entry_pairs(sender_id: str, entry: PolyEntry) -> frozenset[tuple[str, int]]:
@@ -288,79 +274,233 @@ def integrate_map_delta(slam: PolySlam, delta: MapDelta, transform: FrameTransfo
         position, heading times the range, range noise); ``new_verified_m``: only pieces
         of a received curve that also runs along one of our landmarks within that offset.
         Measured in docs/team-link.md: none of them makes the map more accurate.
+
+    The same work in bounded units: :class:`DeltaIntegration`.
     """
-    if new_below_own not in (None, "median", "pose"):
-        raise ValueError(f"new_below_own must be None, 'median' or 'pose', got {new_below_own!r}")
-    cfg = slam.config
-    # Sigma of T_l0,j0 without j's own pose, which enters as correlation through jac_pose_j
-    rest_cov = (transform.jac_pose_l @ cov_l @ transform.jac_pose_l.T
-                + transform.jac_detection @ detection_cov @ transform.jac_detection.T)
-    report = IntegrationReport(received=len(delta.entries))
-    chains = [_chain(entry, max_sag_m) for entry in delta.entries]
-    linearised = transform
-    heading_var = float(slam.ekf.P[2, 2] + cov_l[2, 2]) if angle_rows else math.inf
-    if align and chains:
-        linearised, report.alignment = align_maps(
-            transform, chains, slam, [e.c0_var for e in delta.entries], float(cov_l[2, 2]))
-    own, _, own_slots = own_map_samples(slam)
-    match_own = bool(trim_covered and len(own))
-    min_points = max(4, int(round(overlap_min_m / 0.02)))
-    overlaps: list[Overlap] = []
-    new: list[NewCurve] = []
-    held = _held_pairs(slam, receiver_id)
-    for entry, chain_l in zip(delta.entries, chains, strict=True):
-        pairs = entry_pairs(delta.sender_id, entry)
-        known = np.array([bool(held[slot] & pairs) for slot in range(slam.landmarks.count)],
-                         bool)
-        chain_j = linearised.apply(chain_l)
-        found = _overlaps(slam, entry, chain_j, linearised, own, own_slots, match_own, cover_m,
-                          min_points, max_sag_m, heading_var)
-        # information already held is not fused again
-        report.already_held += sum(bool(known[ov.slot]) for ov in found)
-        overlaps += [replace(ov, tag=pairs) for ov in found if not known[ov.slot]]
-        if not match_own:
-            pieces = [chain_j]
-        else:
-            # a curve we hold (through another robot's transform) may lie farther off
-            reach = cover_m * (3.0 if known.any() else 1.0)
-            pieces = uncovered_pieces(chain_j, own, cover_m=reach, overlap_m=cover_m)
-            if new_verified_m is not None and not any(abs(ov.offset_m) <= new_verified_m
-                                                      for ov in found):
-                report.unverified += len(pieces)
-                pieces = []
-        new += [replace(_new_curve(entry, fit, linearised), tag=pairs) for piece in pieces
-                for fit in fit_polyline(piece, degree=cfg.degree,
-                                        noise_std_m=cfg.range_noise_std_m,
-                                        chain_sag_m=max_sag_m)]
-    report.fitted = len(overlaps) + len(new)
-    t_a = np.array(linearised.pose, float)
-    limit_m = new_max_std_m
-    if new_below_own == "pose":
-        # what a landmark this robot maps now at the sonar's range would be given
-        P = slam.ekf.P
-        pose_var = (float(np.linalg.eigvalsh(P[:2, :2])[-1]) + cfg.max_range_m**2 * float(P[2, 2])
-                    + cfg.range_noise_std_m**2)
-        limit_m = min(limit_m, math.sqrt(pose_var))
-    elif new_below_own == "median":
-        lm = slam.landmarks
-        own_var = [float(slam.ekf.P[3 + slot, 3 + slot]) for slot in range(lm.count)
-                   if int(lm.ids[slot]) not in slam.received_ids]
-        if own_var:
-            limit_m = min(limit_m, math.sqrt(float(np.median(own_var))))
-    result = fuse(slam, transform, rest_cov, t_a, overlaps, new, limit_m)
-    report.merged, report.gated = result.fused, result.gated
-    report.created, report.map_full = result.created, result.map_full
-    report.withheld = result.withheld
-    report.transform_pose, report.transform_cov = result.transform_pose, result.transform_cov
+    job = DeltaIntegration(slam, delta, transform, cov_l, detection_cov, max_sag_m=max_sag_m,
+                           align=align, trim_covered=trim_covered, cover_m=cover_m,
+                           overlap_min_m=overlap_min_m, new_max_std_m=new_max_std_m,
+                           receiver_id=receiver_id, angle_rows=angle_rows,
+                           new_below_own=new_below_own, new_verified_m=new_verified_m)
+    while job.step():
+        pass
+    return job.apply(slam)
+
+
+@dataclass(frozen=True)
+class _Covered:
+    """One received chain's overlap with one landmark, as measured in the preparation."""
+
+    landmark_id: int
+    overlap: Overlap
+    curve: tuple[int, float, np.ndarray, np.ndarray]
+    """The landmark's axis, xi_ref, shape and domain then."""
+    c0: float
+    """Its c0 then."""
+    points_j: np.ndarray
+    """The chain's points near it (j's frame at t_a), and in l's frame: to measure again."""
+    points_l: np.ndarray
+    entry: PolyEntry
+    pairs: frozenset[tuple[str, int]]
+
+
+def _curve_of(slam: PolySlam, slot: int) -> tuple[int, float, np.ndarray, np.ndarray]:
     lm = slam.landmarks
-    for slot, pairs in result.fused_tags:
-        lid = int(lm.ids[slot])
-        before = slam.provenance.get(lid, frozenset())
-        if not pairs <= before:
-            slam.provenance[lid] = before | pairs
-            lm.revision[slot] += 1  # forwarded at the next rendezvous
-    for slot, pairs in result.created_tags:
-        lid = int(lm.ids[slot])
-        slam.provenance[lid] = pairs
-        slam.received_ids.add(lid)
-    return report
+    return (int(lm.axis[slot]), float(lm.xi_ref[slot]), lm.shape[slot].copy(),
+            lm.domain[slot].copy())
+
+
+def _same_curve(a: tuple[int, float, np.ndarray, np.ndarray],
+                b: tuple[int, float, np.ndarray, np.ndarray]) -> bool:
+    return (a[0] == b[0] and a[1] == b[1] and np.array_equal(a[2], b[2])
+            and np.array_equal(a[3], b[3]))
+
+
+class DeltaIntegration:
+    """:func:`integrate_map_delta` as resumable work, for a caller that must bound the
+    time it spends per call (a control loop).
+
+    :meth:`step` does one unit of the preparation and returns whether more remain: the
+    chain of one entry, the alignment, or the overlaps and refit of one entry.  It reads
+    ``view`` and never writes it.  :meth:`apply` then folds the prepared curves into a
+    filter in one call, costing the fusion plus O(points of the overlaps).
+
+    ``view`` may be the live filter, moving on between steps: each unit reads it as it is
+    then and keeps copies of what later units use.  :meth:`apply` finds each overlapped
+    landmark by id in the filter it is given (one removed meanwhile loses its overlap,
+    counted as ``stale``); the overlap's offset follows the landmark's c0 since (exact
+    while its curve is unchanged), and is measured again where the curve changed.
+    Curves prepared as new are inserted as prepared (boundary the filter mapped meanwhile
+    is not re-checked).  Pure computation.
+    """
+
+    def __init__(self, view: PolySlam, delta: MapDelta, transform: FrameTransform,
+                 cov_l: np.ndarray, detection_cov: np.ndarray, *, max_sag_m: float = 0.005,
+                 align: bool = True, trim_covered: bool = True, cover_m: float = 0.1,
+                 overlap_min_m: float = 0.1, new_max_std_m: float = math.inf,
+                 receiver_id: str | None = None, angle_rows: bool = True,
+                 new_below_own: str | None = None,
+                 new_verified_m: float | None = None) -> None:
+        if new_below_own not in (None, "median", "pose"):
+            raise ValueError(f"new_below_own must be None, 'median' or 'pose', "
+                             f"got {new_below_own!r}")
+        self.view, self.delta, self.transform = view, delta, transform
+        self.cov_l = np.asarray(cov_l, float)
+        self.new_below_own, self.new_verified_m = new_below_own, new_verified_m
+        self.heading_var = (float(view.ekf.P[2, 2] + self.cov_l[2, 2]) if angle_rows
+                            else math.inf)
+        self.max_sag_m, self.align, self.trim_covered = max_sag_m, align, trim_covered
+        self.cover_m, self.overlap_min_m = cover_m, overlap_min_m
+        self.new_max_std_m, self.receiver_id = new_max_std_m, receiver_id
+        # Sigma of T_l0,j0 without j's own pose, which enters as correlation via jac_pose_j
+        self.rest_cov = (transform.jac_pose_l @ cov_l @ transform.jac_pose_l.T
+                         + transform.jac_detection @ detection_cov @ transform.jac_detection.T)
+        self.report = IntegrationReport(received=len(delta.entries))
+        self.linearised = transform
+        self.units_done = 0
+        self._covered: list[_Covered] = []
+        self._new: list[NewCurve] = []
+        self._work = self._units()
+        self._done = False
+
+    @property
+    def done(self) -> bool:
+        """The preparation is complete: :meth:`apply` may be called."""
+        return self._done
+
+    def step(self) -> bool:
+        """One unit of the preparation; ``True`` while more remain."""
+        if not self._done and next(self._work, _DONE) is _DONE:
+            self._done = True
+        self.units_done += not self._done
+        return not self._done
+
+    def _units(self):  # generator: one yield per unit of work
+        view, cfg, delta = self.view, self.view.config, self.delta
+        chains = []
+        for entry in delta.entries:
+            chains.append(_chain(entry, self.max_sag_m))
+            yield
+        # the map as it is now (later units see the same map through these copies)
+        held = _held_pairs(view, self.receiver_id)
+        ids = view.landmarks.ids[:view.landmarks.count].copy()
+        own, _, own_slots = yield from own_map_samples_stepwise(view)
+        if self.align and chains:  # one unit (align_maps is not stepwise)
+            self.linearised, self.report.alignment = align_maps(
+                self.transform, chains, view, [e.c0_var for e in delta.entries],
+                float(self.cov_l[2, 2]))
+            yield
+        linearised, cover_m = self.linearised, self.cover_m
+        match_own = bool(self.trim_covered and len(own))
+        min_points = max(4, int(round(self.overlap_min_m / 0.02)))
+        yield
+        for entry, chain_l in zip(delta.entries, chains, strict=True):
+            pairs = entry_pairs(delta.sender_id, entry)
+            chain_j = linearised.apply(chain_l)
+            found: list[Overlap] = []
+            if match_own:
+                pts = _densify_chain(chain_j, 0.02)
+                dist, idx = yield from nearest_points_stepwise(own, pts)
+                covered = dist <= cover_m
+                for slot in np.unique(own_slots[idx[covered]]):
+                    mine = covered & (own_slots[idx] == slot)
+                    if np.count_nonzero(mine) < min_points:
+                        continue
+                    slot = int(slot)
+                    if slot >= view.landmarks.count or view.landmarks.ids[slot] != ids[slot]:
+                        continue  # gone since the samples
+                    pts_l = to_sender_frame(linearised, pts[mine])
+                    ov = overlap_offset(view, slot, pts[mine], pts_l, linearised, entry.axis,
+                                        entry.c0_var, self.max_sag_m, self.heading_var)
+                    if ov is not None:
+                        found.append(ov)
+                        self._covered.append(_Covered(
+                            int(ids[slot]), ov, _curve_of(view, slot),
+                            float(view.ekf.x[3 + slot]), pts[mine], pts_l, entry, pairs))
+                # a curve we hold (through another robot's transform) may lie farther off
+                known = any(bool(h & pairs) for h in held)
+                reach = cover_m * (3.0 if known else 1.0)
+                pieces = uncovered_pieces(chain_j, own, cover_m=reach, overlap_m=cover_m,
+                                          dist=dist)
+                if self.new_verified_m is not None and not any(
+                        abs(ov.offset_m) <= self.new_verified_m for ov in found):
+                    self.report.unverified += len(pieces)
+                    pieces = []
+            else:
+                pieces = [chain_j]
+            yield
+            for piece in pieces:
+                fits = yield from fit_polyline_stepwise(piece, degree=cfg.degree,
+                                                        noise_std_m=cfg.range_noise_std_m,
+                                                        chain_sag_m=self.max_sag_m)
+                self._new += [replace(_new_curve(entry, fit, linearised), tag=pairs)
+                              for fit in fits]
+
+    def apply(self, slam: PolySlam) -> IntegrationReport:
+        """Fold the prepared delta into ``slam`` (in place) and return the report."""
+        if not self._done:
+            raise RuntimeError("DeltaIntegration.apply before the preparation is done")
+        report, lm = self.report, slam.landmarks
+        held = _held_pairs(slam, self.receiver_id)
+        slots = {int(lid): slot for slot, lid in enumerate(lm.ids[:lm.count])}
+        overlaps: list[Overlap] = []
+        for c in self._covered:
+            slot = slots.get(c.landmark_id)
+            if slot is None:
+                report.stale += 1
+                continue
+            if _same_curve(c.curve, _curve_of(slam, slot)):
+                # offset = mean(received v - curve(u) - c0): follows c0 exactly
+                ov = replace(c.overlap, slot=slot,
+                             offset_m=c.overlap.offset_m - (float(slam.ekf.x[3 + slot]) - c.c0))
+            else:
+                ov = overlap_offset(slam, slot, c.points_j, c.points_l, self.linearised,
+                                    c.entry.axis, c.entry.c0_var, self.max_sag_m,
+                                    self.heading_var)
+                if ov is None:
+                    continue
+            if held[slot] & c.pairs:  # information already held is not fused again
+                report.already_held += 1
+            else:
+                overlaps.append(replace(ov, tag=c.pairs))
+        new = self._new
+        report.fitted = len(overlaps) + len(new)
+        t_a = np.array(self.linearised.pose, float)
+        result = fuse(slam, self.transform, self.rest_cov, t_a, overlaps, new,
+                      self._new_limit_m(slam))
+        report.merged, report.gated = result.fused, result.gated
+        report.created, report.map_full = result.created, result.map_full
+        report.withheld = result.withheld
+        report.transform_pose, report.transform_cov = result.transform_pose, result.transform_cov
+        for slot, pairs in result.fused_tags:
+            lid = int(lm.ids[slot])
+            before = slam.provenance.get(lid, frozenset())
+            if not pairs <= before:
+                slam.provenance[lid] = before | pairs
+                lm.revision[slot] += 1  # forwarded at the next rendezvous
+        for slot, pairs in result.created_tags:
+            lid = int(lm.ids[slot])
+            slam.provenance[lid] = pairs
+            slam.received_ids.add(lid)
+        return report
+
+
+    def _new_limit_m(self, slam: PolySlam) -> float:
+        """The c0 standard deviation below which a new curve is inserted, on ``slam`` now."""
+        cfg, limit_m = slam.config, self.new_max_std_m
+        if self.new_below_own == "pose":
+            # what a landmark this robot maps now at the sonar's range would be given
+            P = slam.ekf.P
+            pose_var = (float(np.linalg.eigvalsh(P[:2, :2])[-1])
+                        + cfg.max_range_m**2 * float(P[2, 2]) + cfg.range_noise_std_m**2)
+            limit_m = min(limit_m, math.sqrt(pose_var))
+        elif self.new_below_own == "median":
+            lm = slam.landmarks
+            own_var = [float(slam.ekf.P[3 + slot, 3 + slot]) for slot in range(lm.count)
+                       if int(lm.ids[slot]) not in slam.received_ids]
+            if own_var:
+                limit_m = min(limit_m, math.sqrt(float(np.median(own_var))))
+        return limit_m
+
+
+_DONE = object()

@@ -237,7 +237,9 @@ def fuse(slam: PolySlam, transform_prior: FrameTransform, rest_cov: np.ndarray,
     P[:, :] = PZ[:n, :n]
 
     dt = t_offset()
-    added: list[tuple[int, np.ndarray]] = []
+    added_rows = np.empty(len(new), np.intp)  # state rows and g's of the landmarks added
+    added_g = np.empty((len(new), 3))
+    n_added = 0
     for cand in new:
         if ekf.n_landmarks >= ekf.max_landmarks:
             result.map_full += 1
@@ -253,10 +255,11 @@ def fuse(slam: PolySlam, transform_prior: FrameTransform, rest_cov: np.ndarray,
         m = 3 + slot
         Pn = ekf.P
         Pn[m, :n] = Pn[:n, m] = g @ PZ[t_cols, :n]
-        for other_slot, g_other in added:
-            o = 3 + other_slot
-            Pn[m, o] = Pn[o, m] = float(g @ PZ[t_cols, t_cols] @ g_other)
-        added.append((slot, g))
+        if n_added:  # with the other new landmarks, through t (vectorised: up to ~100)
+            rows = added_rows[:n_added]
+            Pn[m, rows] = Pn[rows, m] = added_g[:n_added] @ (g @ PZ[t_cols, t_cols])
+        added_rows[n_added], added_g[n_added] = m, g
+        n_added += 1
         # a teammate's landmark: its sensors confirmed it (slam_core/lifecycle.py)
         slam.landmarks.append(cand.fit.axis, cand.fit.xi_ref, cand.fit.shape,
                               cand.fit.domain, slam.step_count, confirmed=True)

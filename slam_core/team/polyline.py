@@ -47,10 +47,12 @@ Pure computation: no I/O.
 from __future__ import annotations
 
 import math
+from collections.abc import Generator
 from dataclasses import replace
 
 import numpy as np
 
+from slam_core.geometry import run_to_end
 from slam_core.polynomial import PolyFit, fit_polynomial
 
 #: Relative length tolerance of the bisection that places each vertex.
@@ -266,7 +268,8 @@ def polynomial_to_polyline(axis: int, xi_ref: float, shape: np.ndarray, c0: floa
 def fit_polyline(vertices: np.ndarray, degree: int = 3, max_rms_m: float = 0.002,
                  noise_std_m: float = 0.0, *, chain_sag_m: float | None = 0.005,
                  step_m: float = 0.01, min_length_m: float = 0.1) -> list[PolyFit]:
-    """Polynomials (``fit_polynomial``, principal variate axis) covering a chain.
+    """Polynomials (``fit_polynomial``, principal variate axis) covering a chain
+    (:func:`fit_polyline_stepwise` run to its end).
 
     The chain is resampled every ``step_m`` of arc length and fitted; a fit is split at the
     chain's middle vertex, and both halves refitted, when the samples fold back along the
@@ -321,6 +324,17 @@ def fit_polyline(vertices: np.ndarray, degree: int = 3, max_rms_m: float = 0.002
         systematic, not independent noise, so it does not shrink with the number of
         samples; the caller adds the transform's and the sender's uncertainty.
     """
+    return run_to_end(fit_polyline_stepwise(
+        vertices, degree, max_rms_m, noise_std_m, chain_sag_m=chain_sag_m, step_m=step_m,
+        min_length_m=min_length_m))
+
+
+def fit_polyline_stepwise(vertices: np.ndarray, degree: int = 3, max_rms_m: float = 0.002,
+                          noise_std_m: float = 0.0, *, chain_sag_m: float | None = 0.005,
+                          step_m: float = 0.01, min_length_m: float = 0.1
+                          ) -> Generator[None, None, list[PolyFit]]:
+    """:func:`fit_polyline` in units of work: yields after the spline and after each
+    polynomial fitted; returns the same fits.  Invalid arguments raise at the first step."""
     pts = np.asarray(vertices, dtype=float)
     if pts.ndim != 2 or pts.shape[1] != 2:
         raise ValueError(f"vertices must have shape (K, 2), got {pts.shape}")
@@ -355,6 +369,7 @@ def fit_polyline(vertices: np.ndarray, degree: int = 3, max_rms_m: float = 0.002
         bulge = np.hypot(*(spline(tau) - _on_chords(tau, t, pts)).transpose(2, 0, 1)).max(axis=1)
         factor = np.minimum(1.0, chain_sag_m / np.maximum(bulge, np.finfo(float).tiny))
     min_samples = 2 * degree + 2
+    yield
 
     def samples_between(t_a: float, t_b: float, n: int, chords: bool) -> np.ndarray:
         tt = np.linspace(t_a, t_b, n)
@@ -365,21 +380,23 @@ def fit_polyline(vertices: np.ndarray, degree: int = 3, max_rms_m: float = 0.002
         # p = C(τ) + f_k (S(τ) − C(τ))
         return on_chain + factor[span, None] * (spline(tt) - on_chain)
 
-    def fit_piece(i: int, j: int) -> list[PolyFit]:
+    def fit_piece(i: int, j: int) -> Generator[None, None, list[PolyFit]]:
         length = float(t[j] - t[i])
         n = max(math.ceil(length / step_m) + 1, min_samples)
         samples = samples_between(t[i], t[j], n, chords=False)
         fit = fit_polynomial(samples, np.ones(n), degree, axis=None, noise_std_m=noise_std_m)
+        yield
         du = np.diff(samples[:, fit.axis])
         folded = not (np.all(du > 0.0) or np.all(du < 0.0))
         if j - i >= 2 and (folded or (fit.rms_m > max_rms_m and length > min_length_m)):
             mid = (i + j) // 2
-            return fit_piece(i, mid) + fit_piece(mid, j)
+            return (yield from fit_piece(i, mid)) + (yield from fit_piece(mid, j))
         if folded:
             # one segment whose spline piece folds: its chord never does
             samples = samples_between(t[i], t[j], n, chords=True)
             fit = fit_polynomial(samples, np.ones(n), degree, axis=None,
                                  noise_std_m=noise_std_m)
+            yield
         return [replace(fit, c0_var=fit.rms_m**2 + noise_std_m**2)]
 
-    return fit_piece(0, len(pts) - 1)
+    return (yield from fit_piece(0, len(pts) - 1))
