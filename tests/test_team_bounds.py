@@ -21,6 +21,7 @@ from firmware_bridge.teamlink.loopback import LoopbackNetwork
 from firmware_bridge.teamlink.plausibility import DeltaScreen
 from firmware_bridge.teamlink.rendezvous import COMPLETED, Rendezvous
 from slam_core.team import bounds, wire
+from slam_core.team.bounds import DeltaBounds
 from slam_core.team.exchange import PeerLedger, map_delta_entries
 from slam_core.team.polyline import polynomial_to_polyline
 
@@ -174,6 +175,80 @@ def test_a_peer_that_keeps_sending_implausible_entries_is_muted_then_heard_again
         assert same_map(slams[fr.j], before)
         # the mute ends after mute_s
         assert screen.muted(fr.l, 109.0) and not screen.muted(fr.l, 111.0)
+    finally:
+        for hook in hooks.values():
+            hook.close()
+
+
+# --- what the Ack says: deferred entries are sent again, implausible ones are not ----------
+
+
+def _l_entries(fr) -> list[int]:
+    entries, _ = map_delta_entries(fr.before[fr.l], PeerLedger(), peer_id=fr.j)
+    return [e.landmark_id for e in entries]
+
+
+def test_entries_over_the_budget_are_deferred_by_the_ack_and_sent_again_until_all_went():
+    per_contact = 3
+    screen = DeltaScreen(DeltaBounds(max_entries=per_contact), mute_after=1)
+    fr, hooks, slams = forging_team((), screen=screen)
+    try:
+        wanted = _l_entries(fr)
+        assert len(wanted) > 2 * per_contact
+        l_rdv = hooks[fr.l].rendezvous
+        taken: list[int] = []
+        for contact in range(5):
+            sent_before = dict(l_rdv.ledgers.get(fr.j, PeerLedger()).sent)
+            ended = rendezvous_once(fr, hooks, slams, 10.0 * contact)
+            assert [e.outcome for e in ended[fr.j]] == [COMPLETED]
+            ledger = l_rdv.ledgers[fr.j].sent
+            new = [lid for lid in wanted if lid in ledger and lid not in sent_before]
+            # each contact delivers the next three of l's landmarks, in l's order
+            assert new == [lid for lid in wanted if lid not in taken][:per_contact]
+            taken += new
+            if len(taken) == len(wanted):
+                break
+        assert taken == wanted
+        stats = l_rdv.stats[fr.j]
+        assert stats.entries_sent == len(wanted)
+        # deferred: everything beyond the first three, then beyond the next three, ...
+        n = len(wanted)
+        assert stats.entries_deferred == sum(n - k for k in range(per_contact, n, per_contact))
+        peer = screen.peers[fr.l]
+        assert peer.entries_deferred == stats.entries_deferred and peer.entries_dropped == 0
+        assert peer.mutes == 0 and not screen.status(50.0)[fr.l]["muted"]  # not implausible
+        assert hooks[fr.j].rendezvous.stats[fr.l].entries_received == len(wanted)
+    finally:
+        for hook in hooks.values():
+            hook.close()
+
+
+def test_an_implausible_entry_counts_as_delivered_and_is_not_sent_again():
+    genuine = map_delta_entries(first_rendezvous().before[first_rendezvous().l], PeerLedger(),
+                                peer_id=first_rendezvous().j)[0]
+    longest = max(genuine, key=lambda e: e.domain[1] - e.domain[0])
+    span = longest.domain[1] - longest.domain[0]
+    screen = DeltaScreen(DeltaBounds(max_domain_m=0.99 * span), mute_after=3)
+    fr, hooks, slams = forging_team((), screen=screen)
+    try:
+        assert [e.outcome for e in rendezvous_once(fr, hooks, slams, 0.0)[fr.j]] == [COMPLETED]
+        ledger = hooks[fr.l].rendezvous.ledgers[fr.j].sent
+        assert longest.landmark_id in ledger  # the Ack did not ask for it again
+        assert hooks[fr.l].rendezvous.stats[fr.j].entries_deferred == 0
+        peer = screen.peers[fr.l]
+        assert peer.entries_dropped == peer.dropped[bounds.DOMAIN] >= 1
+        assert peer.entries_deferred == 0 and peer.offending_in_row == 1
+        # unchanged since, so the next contact does not send it again
+        sent, send = [], hooks[fr.l].link.send
+
+        def recording(topic, msg, to=None):
+            if topic is Topic.DELTA:
+                sent.append(msg)
+            return send(topic, msg, to=to)
+
+        hooks[fr.l].link.send = recording
+        rendezvous_once(fr, hooks, slams, 10.0)
+        assert sent and longest.landmark_id not in {e.landmark_id for e in sent[-1].entries}
     finally:
         for hook in hooks.values():
             hook.close()

@@ -126,7 +126,8 @@ def map_deltas(draw, max_entries: int = 12) -> MapDelta:
     )  # fmt: skip
 
 
-acks = st.builds(Ack, sender_id=robot_ids, acked_seq=u32, applied=st.integers(0, 2048))
+acks = st.builds(Ack, sender_id=robot_ids, acked_seq=u32, applied=st.integers(0, 2048),
+                 deferred=st.lists(u32, max_size=8, unique=True).map(tuple))
 messages = hellos() | map_deltas() | acks
 
 
@@ -174,6 +175,18 @@ def test_round_trip_equals_float32_rounded_message(msg):
     assert np.all(np.abs(got - want) <= 2.0**-24 * np.abs(want) + 1e-45)
     # The encoding is canonical: a decoded message re-encodes to the same bytes.
     assert encode(back) == data
+
+
+def test_an_ack_with_deferred_ids_is_version_2_and_one_without_stays_version_1():
+    deferred = Ack(sender_id="r2", acked_seq=11, applied=2, deferred=(40, 7))
+    data = encode(deferred)
+    assert data[2] == 2 and data[6:-4] == pid("r2") + struct.pack("<IHHII", 11, 2, 2, 40, 7)
+    assert decode(data) == deferred
+    assert encode(ACK)[2] == 1 and decode(encode(ACK)).deferred == ()
+    with pytest.raises(ValueError):
+        Ack(sender_id="r2", acked_seq=1, applied=0, deferred=(3, 3))
+    with pytest.raises(TypeError):
+        Ack(sender_id="r2", acked_seq=1, applied=0, deferred="12")
 
 
 def test_examples_round_trip_and_helpers():
@@ -368,7 +381,8 @@ BAD_FRAMES = {
     "empty": (b"", "too short", 0),
     "short": (b"PS\x01\x03\x00", "too short", 5),
     "magic": (b"PX" + encode(ACK)[2:], "magic", 0),
-    "version": (frame(3, pid("r2") + struct.pack("<IH", 1, 1), version=2), "version", 2),
+    "version": (frame(1, hello_payload(), version=2), "version", 2),
+    "version 3": (frame(3, pid("r2") + struct.pack("<IH", 1, 1), version=3), "version", 2),
     "truncated": (encode(ACK)[:-1], "truncated", 18),
     "trailing": (encode(ACK) + b"\x00", "trailing", 19),
     "crc": (encode(ACK)[:-1] + bytes([encode(ACK)[-1] ^ 0x80]), "CRC", 15),
@@ -383,6 +397,14 @@ BAD_FRAMES = {
     "ack short": (frame(3, pid("r2") + b"\x01\x00\x00"), "inside Ack fields", 9),
     "ack extra": (frame(3, pid("r2") + struct.pack("<IH", 1, 1) + b"\x00"), "unread", 15),
     "ack absurd": (frame(3, pid("r2") + struct.pack("<IH", 1, 5000)), "applied", 13),
+    "ack v2 none deferred": (frame(3, pid("r2") + struct.pack("<IHH", 1, 1, 0), version=2),
+                             "deferred count 0", 15),
+    "ack v2 short": (frame(3, pid("r2") + struct.pack("<IHHI", 1, 1, 2, 7), version=2),
+                     "inside deferred id 1", 21),
+    "ack v2 repeat": (frame(3, pid("r2") + struct.pack("<IHHII", 1, 1, 2, 7, 7), version=2),
+                      "repeats id 7", 21),
+    "ack v2 absurd": (frame(3, pid("r2") + struct.pack("<IHH", 1, 1, 5000), version=2),
+                      "deferred count 5000", 15),
     "hello nan time": (frame(1, hello_payload(time=NAN)), "time_s", 17),
     "hello inf x": (frame(1, hello_payload(pose=(math.inf, 0, 0))), "pose x1", 25),
     "hello nan theta": (frame(1, hello_payload(pose=(0, 0, NAN))), "pose theta", 33),

@@ -271,7 +271,7 @@ def test_an_integration_that_fails_halfway_leaves_no_half_merged_map(monkeypatch
 
     def fit_then_fail(*args, **kwargs):
         calls.append(1)
-        if len(calls) == 3:  # some entries prepared, a slice or more in
+        if len(calls) >= 3:  # some entries prepared, a slice or more in (both robots)
             raise FloatingPointError("simulated failure in the middle of the preparation")
         return (yield from exchange_module.fit_polyline_stepwise.__wrapped__(*args, **kwargs))
 

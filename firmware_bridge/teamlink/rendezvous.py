@@ -137,7 +137,9 @@ class PeerStats:
     messages_received: int = 0
     wire_bytes_received: int = 0
     entries_sent: int = 0
-    """Polynomials in our MapDeltas that the peer acknowledged."""
+    """Polynomials in our MapDeltas that the peer acknowledged (not deferred)."""
+    entries_deferred: int = 0
+    """Polynomials of ours the peer deferred (over its budget): sent again next time."""
     entries_received: int = 0
     """Polynomials in the peer's MapDeltas that we integrated."""
     completed: int = 0
@@ -215,8 +217,8 @@ class _Session:
     delta_at_s: float | None = None
     """When the peer's MapDelta was accepted."""
     integrate_calls: int = 0
-    refused: tuple[int, ...] = ()
-    """Landmark ids of the peer's delta dropped by the screening."""
+    deferred: tuple[int, ...] = ()
+    """Landmark ids of the peer's delta deferred by the screening (Ack.deferred)."""
 
 
 def adopt(slam: PolySlam, trial: PolySlam) -> None:
@@ -455,11 +457,9 @@ class Rendezvous:
         cfg, theirs = self.config, session.peer_hello
         assert theirs is not None
         session.pending_delta = None
-        screened = self.screen.screen(session.peer, delta, theirs.pose, now_s)
-        kept = {e.landmark_id for e in screened.entries}
-        session.refused = tuple(e.landmark_id for e in delta.entries
-                                if e.landmark_id not in kept)
-        delta = screened
+        screening = self.screen.screen(session.peer, delta, theirs.pose, now_s)
+        session.deferred = screening.deferred[:wire.MAX_ENTRIES]
+        delta = screening.delta
         # our detection nearest to the peer's: both robots' poses at (nearly) one instant
         own = self._nearest(session.peer, theirs.time_s) or session.sighting
         det = own.detection
@@ -525,7 +525,8 @@ class Rendezvous:
         session.copy_s, session.integrate_s = t1 - t0, session.integrate_s + t2 - t1
         self._stats(session.peer).entries_received += len(job.delta.entries)
         ack = wire.Ack(sender_id=self.robot_id, acked_seq=job.delta.seq,
-                       applied=min(report.received, wire.MAX_APPLIED))
+                       applied=min(report.received, wire.MAX_APPLIED),
+                       deferred=session.deferred)
         out = [self._emit(Outgoing(Topic.ACK, session.peer, ack))]
         self._maybe_done(session, now_s)
         return out
@@ -543,9 +544,15 @@ class Rendezvous:
         if session is None or sent is None or ack.acked_seq != sent.seq or session.acked:
             self._stats(ack.sender_id).stale += 1
             return []
-        mark_sent(self.ledgers[session.peer], sent.entries, sent.removed)
+        # what the peer deferred is sent again; the rest (implausible ones too: the same
+        # polynomial would be dropped again) counts as delivered
+        deferred = set(ack.deferred)
+        delivered = tuple(e for e in sent.entries if e.landmark_id not in deferred)
+        mark_sent(self.ledgers[session.peer], delivered, sent.removed)
         session.acked = True
-        self._stats(session.peer).entries_sent += len(sent.entries)
+        stats = self._stats(session.peer)
+        stats.entries_sent += len(delivered)
+        stats.entries_deferred += len(sent.entries) - len(delivered)
         self._maybe_done(session, now_s)
         return []
 

@@ -52,6 +52,9 @@ BUDGET = "rendezvous_budget"
 NON_FINITE = "non_finite"
 REASONS = (TOO_MANY, DOMAIN, RADIUS, SLOPE, CURVATURE, VARIANCE, LENGTH, VERTICES, BUDGET,
            NON_FINITE)
+#: Reasons that say nothing against the entry itself (the delta was over the rendezvous's
+#: budget when it came): the entry is *deferred*, taken in a later, smaller delta.
+DEFERRED = (TOO_MANY, BUDGET)
 
 
 @dataclass(frozen=True)

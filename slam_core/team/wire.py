@@ -471,6 +471,10 @@ class Ack:
     """``seq`` of the acknowledged message, u32."""
     applied: int
     """Entries plus removals the receiver applied, 0..:data:`MAX_APPLIED`."""
+    deferred: tuple[int, ...] = ()
+    """Landmark ids of the MapDelta's entries the receiver did not take this time but
+    would take in a later delta (over its per-rendezvous budget): the sender sends them
+    again.  Every other entry counts as delivered.  Non-empty: written as version 2."""
 
     def __post_init__(self) -> None:
         _set(self, "sender_id", _text(self, "sender_id", self.sender_id))
@@ -479,6 +483,14 @@ class Ack:
         if applied > MAX_APPLIED:
             raise ValueError(f"Ack.applied must be <= {MAX_APPLIED}, got {applied}")
         _set(self, "applied", applied)
+        if isinstance(self.deferred, str | bytes) or not isinstance(self.deferred, Sequence):
+            raise TypeError(f"Ack.deferred must be a sequence of ids, got {self.deferred!r}")
+        deferred = tuple(_integer(self, f"deferred[{i}]", v, 32)
+                         for i, v in enumerate(self.deferred))
+        if len(deferred) > MAX_ENTRIES:
+            raise ValueError(f"Ack defers {len(deferred)} ids, max {MAX_ENTRIES}")
+        _raise_if(self, "deferred", _duplicate_problem(deferred, "deferred id"))
+        _set(self, "deferred", deferred)
 
 
 Message: TypeAlias = Hello | MapDelta | Ack
@@ -544,6 +556,9 @@ def encode(msg: Message) -> bytes:
     elif isinstance(msg, Ack):
         kind = MessageType.ACK
         body = _ACK_FIXED.pack(msg.acked_seq, msg.applied)
+        if msg.deferred:
+            body += _U16.pack(len(msg.deferred)) + b"".join(_U32.pack(i) for i in msg.deferred)
+            version = VERSION
     else:
         raise TypeError(f"not a team message: {msg!r}")
     payload = _pack_id(msg.sender_id) + body
@@ -764,7 +779,23 @@ def _decode_ack(reader: _Reader, sender_id: str) -> Ack:
     acked_seq, applied = reader.take(_ACK_FIXED, "Ack fields")
     if applied > MAX_APPLIED:
         raise WireFormatError(f"applied count {applied} exceeds {MAX_APPLIED}", base + 4)
-    return Ack(sender_id=sender_id, acked_seq=acked_seq, applied=applied)
+    deferred: list[int] = []
+    if reader.version != VERSION_1:
+        offset = reader.pos
+        (count,) = reader.take(_U16, "deferred count")
+        if not 1 <= count <= MAX_ENTRIES:
+            raise WireFormatError(f"deferred count {count} outside 1..{MAX_ENTRIES} in a "
+                                  f"version 2 Ack (none: write version 1)", offset)
+        seen: set[int] = set()
+        for index in range(count):
+            offset = reader.pos
+            (landmark_id,) = reader.take(_U32, f"deferred id {index}")
+            if landmark_id in seen:
+                raise WireFormatError(f"deferred id {index} repeats id {landmark_id}", offset)
+            seen.add(landmark_id)
+            deferred.append(landmark_id)
+    return Ack(sender_id=sender_id, acked_seq=acked_seq, applied=applied,
+               deferred=tuple(deferred))
 
 
 _DECODERS: dict[int, Callable[[_Reader, str], Message]] = {
@@ -823,8 +854,9 @@ def decode(data: bytes | bytearray | memoryview) -> Message:
     decoder = _DECODERS.get(kind)
     if decoder is None:
         raise WireFormatError(f"unknown message type {kind}", 3)
-    if version != VERSION_1 and kind != MessageType.MAP_DELTA:
-        raise WireFormatError(f"version {version} is only for a MapDelta with provenance", 2)
+    if version != VERSION_1 and kind not in (MessageType.MAP_DELTA, MessageType.ACK):
+        raise WireFormatError(f"version {version} is only for a MapDelta with provenance "
+                              f"or an Ack with deferred ids", 2)
     reader = _Reader(buf, HEADER_SIZE, crc_at, version)
     sender_id = reader.text("sender id")
     try:
