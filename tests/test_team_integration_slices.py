@@ -92,9 +92,11 @@ def test_a_delta_is_integrated_a_slice_per_call_and_applied_at_once(closing):
     closing.append(hooks)
     sync = team(forged, slice_s=None)
     closing.append(sync[2])
-    for r, det in fr.detections().items():
-        hooks[r].local_detection(det)
+    for r, det in fr.detections().items():  # the whole delta at once, for comparison
         sync[2][r].local_detection(det)
+    sync_ended = pump_all(sync[2], sync[3])
+    for r, det in fr.detections().items():  # (detections older than 1 s are refused)
+        hooks[r].local_detection(det)
     before = slam_digest(slams[fr.j])
     j, l_hook = hooks[fr.j], hooks[fr.l]
     units_per_call, applied_at, ended = [], None, []
@@ -122,7 +124,6 @@ def test_a_delta_is_integrated_a_slice_per_call_and_applied_at_once(closing):
     assert max(units_per_call) <= 3 and len(units_per_call) >= 50
     assert ended[0].integrate_calls == len(units_per_call) + 2  # the first and the apply
     # the same map as the delta integrated whole (the filter did not move meanwhile)
-    sync_ended = pump_all(sync[2], sync[3])
     assert [e.outcome for e in sync_ended[fr.j]] == [COMPLETED]
     assert sync_ended[fr.j][0].integrate_calls == 0
     assert same_map(slams[fr.j], sync[3][fr.j])

@@ -73,8 +73,8 @@ def test_a_version_2_frame_must_carry_provenance_and_be_a_map_delta():
     with pytest.raises(wire.WireFormatError, match="without provenance"):
         wire.decode(_reframe(bytes(as_v2), bytes(as_v2[6:-4]) + b"\0\0\0"))
     ack = bytearray(wire.encode(wire.Ack("r2", 5, 1)))
-    ack[2] = 2
-    with pytest.raises(wire.WireFormatError, match="only for a MapDelta"):
+    ack[2] = 2  # a version 2 Ack must carry deferred ids (docs/wire-format.md)
+    with pytest.raises(wire.WireFormatError, match="inside deferred count"):
         wire.decode(_reframe(bytes(ack), bytes(ack[6:-4])))
 
 

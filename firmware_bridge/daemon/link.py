@@ -63,21 +63,33 @@ class Observation:
 @dataclass(frozen=True)
 class RobotIdentity:
     """What tells one robot from another behind the same device name: the firmware
-    version (the only identity the Khepera III protocol offers) and, for a USB serial
-    adapter, its serial number (udev's ``ID_SERIAL_SHORT``, read from sysfs).  The device
-    node itself is no identity: an adapter that re-enumerates comes back as another
-    ``ttyUSBn`` behind the same udev symlink.  URLs (``socket://``, ``k3emu://``) and
-    ptys have the firmware only, so a different robot with the same firmware on a reused
-    name is not detected there."""
+    version (the only identity the Khepera III protocol offers: ``B`` answers version
+    and revision, no serial number) and, for a USB serial adapter, its serial number
+    (udev's ``ID_SERIAL_SHORT``, read from sysfs).  The configured name is resolved first
+    (a ``/dev/serial/by-id/…`` or udev symlink to the ``ttyUSBn`` it points at now): the
+    device node itself is no identity, an adapter that re-enumerates comes back as
+    another ``ttyUSBn`` behind the same symlink.  URLs (``socket://``, ``k3emu://``),
+    ptys and on-board UARTs have the firmware only (:attr:`basis` says so), so a
+    different robot with the same firmware on a reused name is not detected there."""
 
     firmware: str
     usb_serial: str | None = None
+    basis: str = field(default="", compare=False)
+    """What the identity rests on, for the log (the device resolved, or why firmware only);
+    an explanation, not part of the identity."""
 
     @classmethod
-    def of(cls, url: str, firmware: str) -> RobotIdentity:
+    def of(cls, url: str, firmware: str, sys_root: str = "/sys/class/tty") -> RobotIdentity:
         if "://" in url:
-            return cls(firmware)
-        return cls(firmware, _usb_serial(os.path.realpath(url)))
+            return cls(firmware, None, f"firmware only: {url.split('://')[0]}:// URL, no "
+                                       f"USB serial number")
+        device = os.path.realpath(url)
+        serial = _usb_serial(device, sys_root)
+        shown = device if device == url else f"{url} -> {device}"
+        if serial is None:
+            return cls(firmware, None, f"firmware only: {shown} has no USB serial number "
+                                       f"(not a USB adapter: a pty or UART?)")
+        return cls(firmware, serial, f"USB serial of {shown}")
 
     def describe(self) -> str:
         return f"firmware {self.firmware}" + (f", USB serial {self.usb_serial}"
@@ -85,19 +97,22 @@ class RobotIdentity:
 
 
 def _usb_serial(device: str, sys_root: str = "/sys/class/tty") -> str | None:
-    """The USB serial number of the adapter behind a tty (``/dev/ttyUSB0``), if any."""
+    """The USB serial number of the adapter behind a tty (``/dev/ttyUSB0``), if any:
+    the ``serial`` attribute of the nearest USB device above the tty's sysfs node."""
     node = os.path.join(sys_root, os.path.basename(device), "device")
-    try:
-        path = os.path.realpath(node)
-    except OSError:
+    if not os.path.exists(node):  # ptys have no sysfs node
         return None
+    path = os.path.realpath(node)
     for _ in range(6):  # from the tty's interface up to the USB device that has "serial"
-        candidate = os.path.join(path, "serial")
         try:
-            with open(candidate, encoding="ascii", errors="replace") as fh:
+            with open(os.path.join(path, "serial"), encoding="ascii",
+                      errors="replace") as fh:
                 return fh.read(128).strip() or None
         except OSError:
-            path = os.path.dirname(path)
+            parent = os.path.dirname(path)
+            if parent == path or os.path.basename(parent).startswith("usb"):
+                return None  # the bus itself: no USB device with a serial on the way
+            path = parent
     return None
 
 
@@ -113,12 +128,16 @@ class RobotLink:
     open_driver
         Factory of the driver (tests hand in a prepared port); default: open
         ``serial.url`` with the configured :class:`~drivers.khepera3.LinkSettings`.
+    sys_root
+        Where the ttys' sysfs nodes are (the USB serial number of the adapter).
     """
 
     def __init__(self, serial: SerialConfig, sensors: SensorConfig, *,
                  clock: Callable[[], float] = time.monotonic,
-                 open_driver: Callable[[], Khepera3] | None = None) -> None:
+                 open_driver: Callable[[], Khepera3] | None = None,
+                 sys_root: str = "/sys/class/tty") -> None:
         self.serial, self.sensors, self._clock = serial, sensors, clock
+        self.sys_root = sys_root
         settings = LinkSettings(baudrate=serial.baudrate, timeout_s=serial.timeout_s,
                                 retries=serial.retries, firmware=serial.firmware)
         self._open = open_driver or (lambda: Khepera3(serial.url, settings))
@@ -217,9 +236,11 @@ class RobotLink:
             # when it opened
             driver.version()
             connection = (self._drivers_opened, driver.stats.reconnects)
-        seen = RobotIdentity.of(self.serial.url, str(driver.firmware))
+        seen = RobotIdentity.of(self.serial.url, str(driver.firmware), self.sys_root)
         if self.identity is None:
             self.identity = seen
+            log.info("robot on %s: %s (%s); every reconnection must match it",
+                     self.serial.url, seen.describe(), seen.basis)
         elif seen != self.identity:
             self.identity_mismatches += 1
             error = (f"not the same robot on {self.serial.url}: {seen.describe()}, was "
