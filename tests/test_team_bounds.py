@@ -189,12 +189,12 @@ def _l_entries(fr) -> list[int]:
 
 
 def test_entries_over_the_budget_are_deferred_by_the_ack_and_sent_again_until_all_went():
-    per_contact = 3
+    wanted = _l_entries(first_rendezvous())
+    assert len(wanted) >= 3
+    per_contact = (len(wanted) - 1) // 2  # three contacts at least
     screen = DeltaScreen(DeltaBounds(max_entries=per_contact), mute_after=1)
     fr, hooks, slams = forging_team((), screen=screen)
     try:
-        wanted = _l_entries(fr)
-        assert len(wanted) > 2 * per_contact
         l_rdv = hooks[fr.l].rendezvous
         taken: list[int] = []
         for contact in range(5):
@@ -203,7 +203,7 @@ def test_entries_over_the_budget_are_deferred_by_the_ack_and_sent_again_until_al
             assert [e.outcome for e in ended[fr.j]] == [COMPLETED]
             ledger = l_rdv.ledgers[fr.j].sent
             new = [lid for lid in wanted if lid in ledger and lid not in sent_before]
-            # each contact delivers the next three of l's landmarks, in l's order
+            # each contact delivers the next per_contact of l's landmarks, in l's order
             assert new == [lid for lid in wanted if lid not in taken][:per_contact]
             taken += new
             if len(taken) == len(wanted):
@@ -211,7 +211,7 @@ def test_entries_over_the_budget_are_deferred_by_the_ack_and_sent_again_until_al
         assert taken == wanted
         stats = l_rdv.stats[fr.j]
         assert stats.entries_sent == len(wanted)
-        # deferred: everything beyond the first three, then beyond the next three, ...
+        # deferred: all beyond the first per_contact, then beyond the next ones, ...
         n = len(wanted)
         assert stats.entries_deferred == sum(n - k for k in range(per_contact, n, per_contact))
         peer = screen.peers[fr.l]
