@@ -338,7 +338,7 @@ class DeltaIntegration:
                  cov_l: np.ndarray, detection_cov: np.ndarray, *, max_sag_m: float = 0.005,
                  align: bool = True, trim_covered: bool = True, cover_m: float = 0.1,
                  overlap_min_m: float = 0.1, new_max_std_m: float = math.inf,
-                 receiver_id: str | None = None, angle_rows: bool = True,
+                 receiver_id: str | None = None, angle_rows: bool = False,
                  new_below_own: str | None = None,
                  new_verified_m: float | None = None) -> None:
         if new_below_own not in (None, "median", "pose"):
