@@ -321,7 +321,7 @@ class ReplayLog:
 
 # ---------------------------------------------------------------------- the daemon
 class DaemonView:
-    """``polyslam run --rerun``: after each filter step, the pose and ellipse; the path and
+    """``polyslam run --rerun``: after each filter step, the pose, ellipse and rays; the path and
     the map (own / received) every ``map_every`` steps (export_map costs more than a step),
     all in the robot's start frame; time is seconds since the daemon started."""
 
@@ -330,8 +330,10 @@ class DaemonView:
         self.log = FilterLog(view, map_every=map_every, path_every=map_every)
         self.t0 = time.monotonic()
 
-    def after_step(self, slam: PolySlam) -> None:
-        self.log.step(self.robot, slam.step_count, time.monotonic() - self.t0, slam, _ORIGIN)
+    def after_step(self, slam: PolySlam, ranges_m: np.ndarray | None = None) -> None:
+        """``ranges_m``: what the step was given (5,), drawn as rays from the estimate."""
+        self.log.step(self.robot, slam.step_count, time.monotonic() - self.t0, slam, _ORIGIN,
+                      ranges_m=ranges_m)
 
     def close(self, slam: PolySlam) -> None:
         if self.robot in self.log.paths:

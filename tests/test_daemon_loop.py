@@ -85,6 +85,9 @@ def test_maps_the_arena_and_the_log_replays_bit_identically(tmp_path):
     assert result.digest == snapshot_digest(cfg)
     assert np.array_equal(result.slam.ekf.P, daemon.slam.ekf.P)
     assert result.poses.shape == (202, 3)
+    last = [r for _, r in read_log(cfg.state.dir / "steps.log").records if r.get("t") == "step"][-1]
+    # what an observer (run --rerun) is shown: the ranges of the last step, as logged
+    assert [None if not np.isfinite(v) else v for v in daemon.last_ranges_m] == last["us"]
 
 
 def test_resume_continues_the_map_and_the_schedule(tmp_path):

@@ -176,10 +176,12 @@ def test_daemon_view_tells_own_from_received(team_rrd, tmp_path):
     slam = sim.agents["r3"].slam
     path = tmp_path / "daemon.rrd"
     live = DaemonView(LiveView(str(path)), "r3", map_every=10)
-    live.after_step(slam)
+    live.after_step(slam, np.array([0.5, np.nan, 1.0, np.nan, 0.3]))
     live.close(slam)
     rrd = Rrd(path)
     assert "/polyslam/r3/map/all" not in rrd.rows and rrd.rows["/polyslam/r3/pose"] == 1
+    rays = rrd.by_step("/polyslam/r3/rays", "LineStrips2D:strips")
+    assert [len(strips(v)) for _, v in rays] == [3]  # the three finite ranges
     received = rrd.by_step("/polyslam/r3/map/received", "LineStrips2D:strips")
     own = rrd.by_step("/polyslam/r3/map/own", "LineStrips2D:strips")
     assert len(strips(received[-1][1])) == len(slam.received_ids) > 0

@@ -71,7 +71,7 @@ def run(args: argparse.Namespace) -> int:
         from firmware_bridge.live_view import DaemonView, LiveView
 
         live = DaemonView(LiveView(args.rerun, recording=f"run {cfg.robot_id}"), cfg.robot_id)
-        daemon.on_step = lambda _timing: live.after_step(daemon.slam)
+        daemon.on_step = lambda _timing: live.after_step(daemon.slam, daemon.last_ranges_m)
     previous = {sig: signal.signal(sig, lambda signum, _frame: daemon.request_stop(
         signal.Signals(signum).name)) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:

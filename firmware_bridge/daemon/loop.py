@@ -200,6 +200,8 @@ class Daemon:
         self._counts_at_s: float | None = None  # loop clock of the previous step's encoders
         self._lag_motion_m = (0.0, 0.0)  # wheel motion extrapolated into the previous step
         self._pose_at_s: float | None = None  # loop clock the step's pose is for
+        self.last_ranges_m: np.ndarray = np.full(5, np.nan)
+        """(5,) the ranges the last filter step was given (for an observer: the live view)."""
         self._snapshot_error: str | None = None
         self._status_error: str | None = None
         self._timing = {key: RollingStats() for key in
@@ -436,6 +438,7 @@ class Daemon:
         fix = self._to_range_time(obs, dl, dr)
         self._consistent = False
         rep: StepReport = slam.step(dl + fix[0], dr + fix[1], obs.ranges_m)
+        self.last_ranges_m = obs.ranges_m
         self._consistent = True
         cmd = self.plan.command(self._plan_row(), obs.ranges_m)
         was_active = self.guard.active
