@@ -345,14 +345,25 @@ class DaemonView:
 _ORIGIN = np.zeros(3)
 
 
-def log_step_log(view: LiveView, summary: dict, period_s: float = 1.0) -> None:
-    """``replay log --rerun``: the replayed poses step by step and the final map, in the
-    robot's start frame (a step log keeps no covariances per step: no ellipses)."""
-    robot = summary["robot_id"]
-    poses = np.asarray(summary["poses"], float)
-    for k, pose in enumerate(poses):
-        view.at(k, k * period_s)
-        view.pose(robot, pose, None)
-        if k % 10 == 0 or k == len(poses) - 1:
-            view.path(robot, poses[:k + 1, :2], None)
-    view.map(robot, _strips(summary["map"], np.zeros(3)), None)
+class StepLogView:
+    """``replay log --rerun``: the replayed filter after each step, as ``run --rerun`` logs
+    it on the robot (pose, ellipse, rays; path and map every ``map_every`` steps), in the
+    robot's start frame; time is the step record's wall-clock stamp since the first step.
+    A step log holds the robot's own data only, so every replayed polynomial is own."""
+
+    def __init__(self, view: LiveView, robot: str, map_every: int = 10) -> None:
+        self.view, self.robot = view, robot
+        self.log = FilterLog(view, map_every=map_every, path_every=map_every)
+        self.t0: float | None = None
+
+    def after_step(self, slam: PolySlam, ranges_m: np.ndarray, record: dict) -> None:
+        ts = float(record.get("ts", 0.0))
+        self.t0 = ts if self.t0 is None else self.t0
+        self.log.step(self.robot, slam.step_count, ts - self.t0, slam, _ORIGIN,
+                      ranges_m=ranges_m)
+
+    def close(self, slam: PolySlam) -> None:
+        if self.robot in self.log.paths:
+            self.log.log_path(self.robot)
+        self.log.log_map(self.robot, slam, _ORIGIN)
+        self.view.close()

@@ -12,11 +12,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import serial
 from rerun.chunk import RrdReader  # rerun-sdk: in the test extra (and polyslam[view])
 
+from drivers.khepera3 import Khepera3, LinkSettings
 from firmware_bridge import carmen_replay as cr
 from firmware_bridge import cli
 from firmware_bridge.cli_args import UsageError
+from firmware_bridge.daemon.config import config_from_document
+from firmware_bridge.daemon.link import RobotLink
+from firmware_bridge.daemon.notify import SystemdNotifier
 from firmware_bridge.live_view import DaemonView, LiveView, ReplayLog, SimulationLog
 from firmware_bridge.simulation import run_single
 from firmware_bridge.team_simulation import TeamSimulation
@@ -213,18 +218,34 @@ def test_the_daemon_does_not_import_rerun_unless_asked(tmp_path):
     assert proc.stdout.strip().splitlines()[-1] == "False"
 
 
-def test_step_log_replay_is_logged_in_the_start_frame(tmp_path):
-    from firmware_bridge.live_view import log_step_log
+def test_step_log_replay_is_logged_like_the_daemon(tmp_path):
+    """replay log --rerun: the replayed filter step by step, in the robot's start frame."""
+    from firmware_bridge.daemon.loop import Daemon
+    from mock_hw.urlhandler import register_url_handler
 
-    poses = [[0.01 * k, 0.0, 0.02 * k] for k in range(25)]
-    entry = {"id": 1, "axis": "x1", "xi_ref": 0.0, "coefficients": [0.0, 0.0, 0.0, 0.5],
-             "domain": [0.0, 1.0]}
+    register_url_handler()
+    port = serial.serial_for_url("k3emu://paper-ideal?robot=r3&clock=virtual&pace=0&seed=1",
+                                 baudrate=115200, timeout=0.2)
+    cfg = config_from_document({
+        "robot_id": "r3", "serial": {"url": "k3emu://unused", "timeout_s": 0.2},
+        "loop": {"period_s": 1.0, "max_steps": 25},
+        "motion": {"plan": "schedule", "schedule_file": "paper", "at_end": "stop"},
+        "state": {"dir": str(tmp_path / "state")}, "slam": {"metres_per_count": 3.068e-5}},
+        base_dir=tmp_path)
+    link = RobotLink(cfg.serial, cfg.sensors, clock=port.clock.monotonic,
+                     open_driver=lambda: Khepera3(port, LinkSettings(timeout_s=0.2)))
+    daemon = Daemon(cfg, clock=port.clock, link=link, notifier=SystemdNotifier({}))
+    daemon.run()
     path = tmp_path / "log.rrd"
-    view = LiveView(str(path))
-    log_step_log(view, {"robot_id": "r7", "poses": poses, "map": [entry]})
-    view.close()
+    assert cli.main(["replay", "log", str(cfg.state.dir / "steps.log"), "--rerun",
+                     str(path)]) == 0
     rrd = Rrd(path)
-    assert rrd.rows["/polyslam/r7/pose"] == 25 and "/polyslam/r7/covariance" not in rrd.rows
-    assert rrd.rows["/polyslam/r7/path/estimate"] == 4  # k = 0, 10, 20, 24
-    (_, (strip,)), = rrd.by_step("/polyslam/r7/map/all", "LineStrips2D:strips")
-    assert abs(strip[0][1] - 0.5) < 1e-6 and abs(strip[-1][0] - 1.0) < 0.03
+    steps = daemon.slam.step_count
+    for entity in ("pose", "covariance", "rays"):
+        assert rrd.rows[f"/polyslam/r3/{entity}"] == steps, entity
+    assert "/polyslam/r3/map/all" not in rrd.rows
+    own = rrd.by_step("/polyslam/r3/map/own", "LineStrips2D:strips")
+    assert len(strips(own[-1][1])) == daemon.slam.landmarks.count > 0
+    (_, (xy,)), = [p for p in rrd.by_step("/polyslam/r3/pose", "Points2D:positions")
+                   if p[0] == steps]
+    assert np.allclose(xy, daemon.slam.ekf.pose[:2], atol=1e-6)  # the replay is exact

@@ -152,7 +152,14 @@ def _replay_carmen(args: argparse.Namespace) -> int:
 def _replay_steplog(args: argparse.Namespace) -> int:
     from firmware_bridge.daemon.steplog import replay_log
 
-    result = replay_log(args.log)  # StepLogError -> exit 2 (cli.main)
+    live = None
+    if args.rerun:
+        from firmware_bridge.daemon.steplog import read_log
+        from firmware_bridge.live_view import LiveView, StepLogView
+
+        robot = str(read_log(args.log).header.get("robot_id"))  # StepLogError -> exit 2
+        live = StepLogView(LiveView(args.rerun, recording=f"replay {args.log.name}"), robot)
+    result = replay_log(args.log, on_step=None if live is None else live.after_step)
     s = result.summary()
     pose = s["final_pose"]
     out = report_stream(args.json)
@@ -166,12 +173,8 @@ def _replay_steplog(args: argparse.Namespace) -> int:
     print(f"snapshots checked: {result.snapshots_checked}, {verdict}", file=out)
     for line in result.mismatches[:10]:
         print(f"  {line}", file=sys.stderr)
-    if args.rerun:
-        from firmware_bridge.live_view import LiveView, log_step_log
-
-        view = LiveView(args.rerun, recording=f"replay {args.log.name}")
-        log_step_log(view, s)
-        view.close()
+    if live is not None:
+        live.close(result.slam)
         if args.rerun.endswith(".rrd"):
             print(f"wrote {args.rerun} (view it: rerun {args.rerun})", file=out)
     if args.json:

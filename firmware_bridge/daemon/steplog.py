@@ -35,6 +35,7 @@ import json
 import math
 import os
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -230,7 +231,9 @@ class ReplayResult:
                 "poses": self.poses.tolist()}
 
 
-def replay_log(path: str | Path) -> ReplayResult:
+def replay_log(path: str | Path,
+               on_step: Callable[[PolySlam, np.ndarray, dict], None] | None = None
+               ) -> ReplayResult:
     """Re-run the filter over a step log (see the module docstring).
 
     The state of every snapshot record that a later session resumes from is kept (a first
@@ -241,6 +244,9 @@ def replay_log(path: str | Path) -> ReplayResult:
     ----------
     path
         The step log.
+    on_step
+        Called after every replayed step with the filter, the ranges it was given and the
+        step record (``replay log --rerun``).
 
     Raises
     ------
@@ -302,6 +308,8 @@ def replay_log(path: str | Path) -> ReplayResult:
                 counts = new
                 ranges = np.array([np.nan if v is None else float(v) for v in rec["us"]])
                 slam.step(dl, dr, ranges)
+                if on_step is not None:  # an observer (replay log --rerun): filter, ranges, record
+                    on_step(slam, ranges, rec)
                 replayed += 1
                 poses.append(slam.ekf.pose.copy())
             elif kind == "snapshot":
