@@ -230,6 +230,12 @@ class FilterLog:
         if k % self.map_every == 0 or map_now:
             self.log_map(robot, slam, start_pose)
 
+    def finish(self, robot: str, slam: PolySlam, start_pose: np.ndarray) -> None:
+        """The whole path and the final map (at the end of a run)."""
+        if robot in self.paths:
+            self.log_path(robot)
+        self.log_map(robot, slam, start_pose)
+
     def log_path(self, robot: str) -> None:
         true = self.true_paths.get(robot)
         self.view.path(robot, np.array(self.paths[robot]), np.array(true) if true else None)
@@ -336,9 +342,7 @@ class DaemonView:
                       ranges_m=ranges_m)
 
     def close(self, slam: PolySlam) -> None:
-        if self.robot in self.log.paths:
-            self.log.log_path(self.robot)
-        self.log.log_map(self.robot, slam, _ORIGIN)
+        self.log.finish(self.robot, slam, _ORIGIN)
         self.view.close()
 
 
@@ -363,7 +367,5 @@ class StepLogView:
                       ranges_m=ranges_m)
 
     def close(self, slam: PolySlam) -> None:
-        if self.robot in self.log.paths:
-            self.log.log_path(self.robot)
-        self.log.log_map(self.robot, slam, _ORIGIN)
+        self.log.finish(self.robot, slam, _ORIGIN)
         self.view.close()
