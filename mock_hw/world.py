@@ -187,12 +187,7 @@ class World:
                 t = (px * ey - py * ex) / denom
                 s = (px * dy - py * dx) / denom
             ok = (np.abs(denom) > 1e-12) & (t > 1e-9) & (s >= 0.0) & (s <= 1.0)
-            t = np.where(ok, t, np.inf)
-            j = np.argmin(t, axis=1)
-            rows = np.arange(len(o))
-            tj = t[rows, j]
-            hit = tj < best
-            best = np.where(hit, tj, best)
+            j, hit, best = _nearer(np.where(ok, t, np.inf), best)
             n = np.stack([-ey[0, j], ex[0, j]], 1)
             n /= np.hypot(n[:, 0], n[:, 1])[:, None]
             normal = np.where(hit[:, None], n, normal)
@@ -207,12 +202,8 @@ class World:
                 hx, hy = t * dx - cx, t * dy - cy
                 rel = (np.arctan2(hy, hx) - arcs[None, :, 3]) % TWO_PI
                 on_arc = ok & (t > 1e-9) & (rel <= arcs[None, :, 4] + 1e-12)
-                t = np.where(on_arc, t, np.inf)
-                j = np.argmin(t, axis=1)
+                j, hit, best = _nearer(np.where(on_arc, t, np.inf), best)
                 rows = np.arange(len(o))
-                tj = t[rows, j]
-                hit = tj < best
-                best = np.where(hit, tj, best)
                 n = np.stack([hx[rows, j], hy[rows, j]], 1) / arcs[j, 2:3]
                 normal = np.where(hit[:, None], n, normal)
         flip = np.sum(normal * d, axis=1) > 0.0
@@ -562,3 +553,12 @@ class _World:
             out.append(RobotSpec(robot_id=rid, start_pose=np.array([x, y, math.radians(th)]),
                                  schedule=np.array(rows, float), path=path))
         return tuple(out)
+
+
+def _nearer(t: np.ndarray, best: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per ray (row of ``t``, hit distances to each boundary, ``inf`` = none): the nearest
+    boundary's index, whether it is nearer than ``best``, and the updated ``best``."""
+    j = np.argmin(t, axis=1)
+    tj = t[np.arange(len(t)), j]
+    hit = tj < best
+    return j, hit, np.where(hit, tj, best)
