@@ -491,9 +491,9 @@ class Daemon:
         read = obs.ranges_at_s[np.isfinite(obs.ranges_at_s)]
         if (previous is not None and obs.counts_at_s is not None and read.size
                 and obs.counts_at_s > previous):
-            share = max(0.0, float(read.mean()) - obs.counts_at_s) / (obs.counts_at_s - previous)
-            ahead = (dl_m * share, dr_m * share)
             self._pose_at_s = float(read.mean())
+            share = max(0.0, self._pose_at_s - obs.counts_at_s) / (obs.counts_at_s - previous)
+            ahead = (dl_m * share, dr_m * share)
         else:
             self._pose_at_s = obs.counts_at_s
         self._lag_motion_m = ahead
