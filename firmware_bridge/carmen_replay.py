@@ -668,13 +668,22 @@ def _fmt(value: float | None, width: int, digits: int) -> str:
     return f"{'-':>{width}}" if value is None else f"{value:{width}.{digits}f}"
 
 
+def _scan_odometry_share(summary: dict) -> str:
+    """Share of the scans (after the first) whose prediction used the scan alignment."""
+    used = [r["scan_odometry_scans"] / max(r["scans"] - 1, 1)
+            for r in summary["robots"].values() if r.get("scan_odometry_scans") is not None]
+    return f"{100 * float(np.mean(used)):.0f} % of the scans" if used else "no scan"
+
+
 def format_table(summary: dict) -> str:
     """The results table printed by ``run_carmen``."""
     n, s = summary["runs"], summary["settings"]
     odo = s["odometry"]
     lines = [f"{summary['dataset']}: {n} run(s) from seed {summary['seed']}, "
              f"{len(summary['beams_deg'])} beams, max range {s['max_range_m']:g} m, "
-             f"wheel slip {odo['wheel_slip_std']:g}, wheelbase {odo['wheelbase_m']:g} m",
+             f"wheel slip {odo['wheel_slip_std']:g}, wheelbase {odo['wheelbase_m']:g} m"
+             + (", odometry fused with scan-to-scan alignment of the other beams (used on "
+                f"{_scan_odometry_share(summary)})" if s.get("scan_odometry") else ""),
              f"{'robot':6} {'scans':>5} {'ATE [m]':>8} {'DR ATE':>7} {'nu [m]':>7} "
              f"{'mu (NEES)':>10} {'CPU ms med/p99':>16} {'landmarks':>9} {'map full':>8}"]
     for rid, r in summary["robots"].items():

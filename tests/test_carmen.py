@@ -289,12 +289,16 @@ def test_scan_odometry_halves_the_dead_reckoning_error_on_the_excerpt(csail, csa
     for seed in range(5):
         settings = cr.ReplaySettings(seed=seed, scan_odometry=True,
                                      odometry=cr.OdometryModel(wheel_slip_std=0.02))
-        run = cr.replay(csail, settings, reference=csail_reference).runs["r1"]
+        result = cr.replay(csail, settings, reference=csail_reference)
+        run = result.runs["r1"]
         ate.append(run.ate_rmse_m)
         dead.append(run.summary()["dead_reckoning_ate_rmse_m"])
         used.append(run.scan_odometry_scans / (len(run.step_s) - 1))
     assert np.mean(ate) < 0.5 * np.mean(dead)
     assert min(used) > 0.9
+    share = round(100 * used[-1])
+    assert f"scan-to-scan alignment of the other beams (used on {share} % of the scans)" in \
+        cr.format_table(cr.summarize([result]))
 
 
 def test_replay_with_perfect_odometry_is_accurate():
