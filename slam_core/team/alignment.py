@@ -33,7 +33,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from slam_core.geometry import nearest_points, run_to_end, wrap_angle
+from slam_core.geometry import nearest_points_stepwise, run_to_end, wrap_angle
 from slam_core.polynomial import polyder, sample_curve
 from slam_core.slam import PolySlam
 from slam_core.team.transform import FrameTransform
@@ -123,16 +123,33 @@ def overlap_rows(pose: np.ndarray, pts_l: list[np.ndarray], own: np.ndarray,
     ``pts_l``: each received chain densified, in l's frame, (K, 2) each; ``own``, ``normals``,
     ``own_slots``: :func:`own_map_samples`.
     """
+    return run_to_end(overlap_rows_stepwise(pose, pts_l, own, normals, own_slots, gate_m,
+                                            min_length_m))
+
+
+def overlap_rows_stepwise(pose: np.ndarray, pts_l: list[np.ndarray], own: np.ndarray,
+                          normals: np.ndarray, own_slots: np.ndarray, gate_m: float,
+                          min_length_m: float, block_pairs: int = 1 << 16
+                          ) -> Generator[None, None, list[OverlapRow]]:
+    """:func:`overlap_rows` in units of about ``block_pairs`` (received point, own point)
+    pairs of the nearest-point search (a chain longer than that is split), the same rows."""
     x, y, th = (float(v) for v in pose)
     c, s = np.cos(th), np.sin(th)
     rot = np.array([[c, -s], [s, c]])
     rows = []
+    pairs = 0
     for index, v in enumerate(pts_l):
         if len(v) < 2:
             continue
+        if pairs and pairs + len(v) * len(own) > block_pairs:
+            yield
+            pairs = 0
+        pairs += len(v) * len(own)
         rv = v @ rot.T
         q = rv + (x, y)
-        dist, idx = nearest_points(own, q)
+        dist, idx = yield from nearest_points_stepwise(own, q, block_pairs)
+        if len(q) > max(1, block_pairs // len(own)):  # it was split, and yielded after
+            pairs = 0
         near = dist < gate_m
         for slot in np.unique(own_slots[idx[near]]):
             mine = near & (own_slots[idx] == slot)
@@ -184,17 +201,48 @@ def align_maps(transform: FrameTransform, chains_l: list[np.ndarray], slam: Poly
     information eigenvalue).  Directions it does not constrain keep the detection's value:
     with parallel walls only, the slide along them is not corrected.
 
+    The same work in bounded units: :func:`align_maps_stepwise`.
+
     Returns the refined transform (its ``pose``; ``cov`` is the posterior of the
     alignment alone, the report's ``posterior_cov``) and the report.
     """
-    own, normals, own_slots = own_map_samples(slam)
-    pts_l = [_densify([chain], 0.02) for chain in chains_l]
+    return run_to_end(align_maps_stepwise(
+        transform, chains_l, slam, c0_vars_l, heading_var_l, gates_m=gates_m,
+        min_length_m=min_length_m, misfit_floor_m=misfit_floor_m,
+        angle_floor_rad=angle_floor_rad, independent_spacing_m=independent_spacing_m,
+        max_mahalanobis=max_mahalanobis, row_gate_chi2=row_gate_chi2,
+        constrained_ratio=constrained_ratio, max_iterations=max_iterations))
+
+
+def align_maps_stepwise(transform: FrameTransform, chains_l: list[np.ndarray],
+                        slam: PolySlam, c0_vars_l: list[float], heading_var_l: float,
+                        gates_m: tuple[float, ...] = (0.3, 0.2, 0.1),
+                        min_length_m: float = 0.3, misfit_floor_m: float = 0.005,
+                        angle_floor_rad: float = 0.002, independent_spacing_m: float = 0.1,
+                        max_mahalanobis: float = 16.27, row_gate_chi2: float = 9.0,
+                        constrained_ratio: float = 1.0, max_iterations: int = 8,
+                        block_pairs: int = 1 << 16
+                        ) -> Generator[None, None, tuple[FrameTransform, AlignmentReport]]:
+    """:func:`align_maps` as resumable work: a generator yielding after each unit (16 of
+    the own map's landmarks sampled or of the received chains densified, about
+    ``block_pairs`` point pairs of a nearest-point search, one Gauss-Newton solve),
+    returning what :func:`align_maps` returns, the same values.  ``slam`` is read at the
+    first step only (its map's samples, the variances used): it may move on between the
+    steps."""
+    # what is read of slam, at the first step (its samples are copied then too)
+    own_var = np.diag(slam.ekf.P)[3:3 + slam.landmarks.count].copy()
+    heading_var = float(slam.ekf.P[2, 2]) + heading_var_l
+    own, normals, own_slots = yield from own_map_samples_stepwise(slam)
+    pts_l = []
+    for index, chain in enumerate(chains_l):
+        if index and index % 16 == 0:
+            yield
+        pts_l.append(densify_chain(chain, 0.02))
     identity = AlignmentReport(0, 0, (0.0, 0.0, 0.0), float("nan"), float("nan"), False)
     if not len(own) or not any(len(v) for v in pts_l):
         return transform, identity
     prior = np.asarray(transform.cov, float) + np.eye(3) * 1e-12
     prior_inv = np.linalg.inv(prior)
-    heading_var = float(slam.ekf.P[2, 2]) + heading_var_l
     base = np.array(transform.pose, float)
     delta = np.zeros(3)
     current = prior
@@ -205,11 +253,12 @@ def align_maps(transform: FrameTransform, chains_l: list[np.ndarray], slam: Poly
     for gate in gates_m:
         for _ in range(max_iterations):
             it += 1
-            rows = overlap_rows(base + delta, pts_l, own, normals, own_slots, gate,
-                                min_length_m)
+            rows = yield from overlap_rows_stepwise(base + delta, pts_l, own, normals,
+                                                    own_slots, gate, min_length_m,
+                                                    block_pairs)
             if not rows:
                 return transform, replace(identity, iterations=it)
-            e, var, J = _stack(rows, slam, c0_vars_l, heading_var, misfit_floor_m,
+            e, var, J = _stack(rows, own_var, c0_vars_l, heading_var, misfit_floor_m,
                                angle_floor_rad, independent_spacing_m)
             # innovation gate: the row's own variance and the transform's current one
             keep = e**2 <= row_gate_chi2 * (var + np.einsum("ij,jk,ik->i", J, current, J))
@@ -226,6 +275,7 @@ def align_maps(transform: FrameTransform, chains_l: list[np.ndarray], slam: Poly
             delta += step
             if np.max(np.abs(step)) < 1e-5:
                 break
+            yield
     info = (J * W[:, None]).T @ J
     posterior = np.linalg.inv(info + prior_inv)
     posterior = 0.5 * (posterior + posterior.T)
@@ -255,18 +305,17 @@ def align_maps(transform: FrameTransform, chains_l: list[np.ndarray], slam: Poly
     return replace(transform, pose=pose, cov=posterior), report
 
 
-def _stack(rows: list[OverlapRow], slam: PolySlam, c0_vars_l: list[float], heading_var: float,
-           misfit_floor_m: float, angle_floor_rad: float, spacing_m: float
+def _stack(rows: list[OverlapRow], own_var: np.ndarray, c0_vars_l: list[float],
+           heading_var: float, misfit_floor_m: float, angle_floor_rad: float, spacing_m: float
            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Residuals, variances and Jacobians (k, 3) of the rows: offset then angle of each."""
     e, var, J = [], [], []
     for row in rows:
         # our c0 moves the curve along its dependent axis, i.e. along the normal by at most
         # that much: its full variance (conservative)
-        own_var = float(slam.ekf.P[3 + row.slot, 3 + row.slot])
         misfit = max(row.misfit_var, misfit_floor_m**2)
         e.append(row.offset_m)
-        var.append(own_var + c0_vars_l[row.chain] + misfit)
+        var.append(float(own_var[row.slot]) + c0_vars_l[row.chain] + misfit)
         J.append(row.jac_offset)
         n_independent = max(2.0, row.length_m / spacing_m)
         e.append(row.angle_rad)
@@ -283,12 +332,14 @@ def _chi2_99(dof: int) -> float:
     return k * (1.0 - 2.0 / (9.0 * k) + z * math.sqrt(2.0 / (9.0 * k))) ** 3
 
 
-def _densify(chains: list[np.ndarray], step_m: float) -> np.ndarray:
-    out = []
-    for chain in chains:
-        for a, b in zip(chain[:-1], chain[1:], strict=True):
-            n = max(1, int(np.ceil(np.hypot(*(b - a)) / step_m)))
-            t = np.linspace(0.0, 1.0, n, endpoint=False)[:, None]
-            out.append(a + t * (b - a))
-        out.append(chain[-1:])
-    return np.vstack(out) if out else np.empty((0, 2))
+def densify_chain(chain: np.ndarray, step_m: float) -> np.ndarray:
+    """The points of a polyline (K, 2) every ``step_m`` or less along each segment (each
+    split into ceil(length / step_m) equal parts), its last vertex included: (M, 2)."""
+    chain = np.asarray(chain, float)
+    d = chain[1:] - chain[:-1]
+    parts = np.maximum(1, np.ceil(np.hypot(d[:, 0], d[:, 1]) / step_m).astype(np.int64))
+    segment = np.repeat(np.arange(len(d)), parts)
+    index = np.arange(len(segment)) - np.repeat(np.cumsum(parts) - parts, parts)
+    # t = index * (1 / parts), as np.linspace(0, 1, parts, endpoint=False) computes it
+    t = index * (1.0 / parts)[segment]
+    return np.vstack([chain[:-1][segment] + t[:, None] * d[segment], chain[-1:]])

@@ -35,7 +35,12 @@ import numpy as np
 from slam_core.geometry import nearest_points, nearest_points_stepwise
 from slam_core.polynomial import PolyFit
 from slam_core.slam import PolySlam
-from slam_core.team.alignment import AlignmentReport, align_maps, own_map_samples_stepwise
+from slam_core.team.alignment import (
+    AlignmentReport,
+    align_maps_stepwise,
+    densify_chain,
+    own_map_samples_stepwise,
+)
 from slam_core.team.fusion import NewCurve, Overlap, fuse, overlap_offset
 from slam_core.team.polyline import fit_polyline_stepwise, polynomial_to_polyline
 from slam_core.team.transform import FrameTransform
@@ -143,7 +148,7 @@ def uncovered_pieces(chain: np.ndarray, own_points: np.ndarray, cover_m: float =
                      dist: np.ndarray | None = None) -> list[np.ndarray]:
     """The parts of ``chain`` (K, 2) farther than ``cover_m`` from our own map.
 
-    ``dist``: the distances of ``chain``'s points every 2 cm (``_densify_chain``) to
+    ``dist``: the distances of ``chain``'s points every 2 cm (``densify_chain``) to
     ``own_points``, when the caller has them.
 
     Choice (not in the paper): where our own map already covers a boundary, our own
@@ -151,7 +156,7 @@ def uncovered_pieces(chain: np.ndarray, own_points: np.ndarray, cover_m: float =
     only the uncovered parts are taken, each extended by ``overlap_m`` into the covered
     part so that it merges with the landmark it continues.
     """
-    pts = _densify_chain(chain, 0.02)
+    pts = densify_chain(chain, 0.02)
     if not len(own_points):
         return [chain]
     if dist is None:
@@ -175,15 +180,6 @@ def uncovered_pieces(chain: np.ndarray, own_points: np.ndarray, cover_m: float =
             pieces.append(pts[lo:hi + 1])
         i = j + 1
     return pieces
-
-
-def _densify_chain(chain: np.ndarray, step_m: float) -> np.ndarray:
-    out = []
-    for a, b in zip(chain[:-1], chain[1:], strict=True):
-        n = max(1, int(np.ceil(np.hypot(*(b - a)) / step_m)))
-        out.append(a + np.linspace(0.0, 1.0, n, endpoint=False)[:, None] * (b - a))
-    out.append(chain[-1:])
-    return np.vstack(out)
 
 
 def _new_curve(entry: PolyEntry, fit: PolyFit, transform: FrameTransform) -> NewCurve:
@@ -321,7 +317,9 @@ class DeltaIntegration:
     time it spends per call (a control loop).
 
     :meth:`step` does one unit of the preparation and returns whether more remain: the
-    chain of one entry, the alignment, or the overlaps and refit of one entry.  It reads
+    chain of one entry, a block of the alignment's nearest-point searches or one of its
+    Gauss-Newton solves (:func:`slam_core.team.alignment.align_maps_stepwise`), a block of
+    an entry's overlap search, or one refitted piece.  It reads
     ``view`` and never writes it.  :meth:`apply` then folds the prepared curves into a
     filter in one call, costing the fusion plus O(points of the overlaps).
 
@@ -385,8 +383,8 @@ class DeltaIntegration:
         held = _held_pairs(view, self.receiver_id)
         ids = view.landmarks.ids[:view.landmarks.count].copy()
         own, _, own_slots = yield from own_map_samples_stepwise(view)
-        if self.align and chains:  # one unit (align_maps is not stepwise)
-            self.linearised, self.report.alignment = align_maps(
+        if self.align and chains:
+            self.linearised, self.report.alignment = yield from align_maps_stepwise(
                 self.transform, chains, view, [e.c0_var for e in delta.entries],
                 float(self.cov_l[2, 2]))
             yield
@@ -399,7 +397,7 @@ class DeltaIntegration:
             chain_j = linearised.apply(chain_l)
             found: list[Overlap] = []
             if match_own:
-                pts = _densify_chain(chain_j, 0.02)
+                pts = densify_chain(chain_j, 0.02)
                 dist, idx = yield from nearest_points_stepwise(own, pts)
                 covered = dist <= cover_m
                 for slot in np.unique(own_slots[idx[covered]]):
