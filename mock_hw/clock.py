@@ -1,16 +1,25 @@
-"""Time sources for the emulated hardware: the system's monotonic clock or a manual one.
+"""Time sources for the emulated hardware: the system's monotonic clock or a simulated one.
 
-Both have ``monotonic()`` (seconds, never decreasing) and ``sleep(seconds)``.  With a
+All have ``monotonic()`` (seconds, never decreasing) and ``sleep(seconds)``.  With a
 :class:`ManualClock` nothing waits: ``sleep`` moves time forward, so tests that exercise
 timeouts and delayed replies run instantly and give the same result every run.
+:class:`SharedClock` is the same idea across processes (the emulator on a pseudo-terminal
+and ``polyslam run``): simulated time in a small memory-mapped file, moved in lockstep, as
+ROS nodes follow a simulator's ``/clock`` under ``use_sim_time``.
 """
 
 from __future__ import annotations
 
 import math
+import mmap
+import os
+import struct
 import threading
 import time
+from pathlib import Path
 from typing import Protocol
+
+from slam_core.errors import InputFileError
 
 
 class Clock(Protocol):
@@ -55,3 +64,103 @@ class ManualClock:
 
     def __repr__(self) -> str:
         return f"ManualClock(now={self._now:.6f})"
+
+
+class ClockFileError(InputFileError):
+    """A shared clock file is missing, not a clock file, or holds no valid time."""
+
+
+_CLOCK_MAGIC = b"polyslam-clock-1"
+_CLOCK_TIME = struct.Struct("<d")  # seconds, after the magic
+_CLOCK_SIZE = len(_CLOCK_MAGIC) + _CLOCK_TIME.size
+
+
+class SharedClock:
+    """Simulated time shared by processes through a memory-mapped file (lockstep).
+
+    ``polyslam mock-serial --sim-clock FILE`` creates the file, ``polyslam run --sim-clock
+    FILE`` opens it.  Time moves only when a process moves it: the daemon's ``sleep`` (the
+    wait for the next period) and the emulator's replies (to the instant the reply's last
+    byte arrives, see :class:`~mock_hw.pty_server.PtyServer`).  The serial protocol is
+    strictly request then reply, so exactly one side moves the clock at any moment: the
+    daemon between exchanges, the emulator while the daemon waits for its reply.  What the
+    robot does is then a function of the bytes exchanged alone, not of how fast the machine
+    runs them: a run is the same on a loaded machine as on an idle one.
+
+    What this clock cannot model: a serial timeout of the daemon still waits on the wall
+    clock (pyserial's), and moves no simulated time.  Use it for fault-free runs.
+    """
+
+    def __init__(self, path: str | Path, _map: mmap.mmap) -> None:
+        self.path = Path(path)
+        self._map = _map
+
+    @classmethod
+    def create(cls, path: str | Path, start_s: float = 0.0) -> SharedClock:
+        """A new clock file at ``path`` (replacing what is there) reading ``start_s``."""
+        if not math.isfinite(start_s):
+            raise ValueError(f"start time must be finite, got {start_s!r}")
+        path = Path(path)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        tmp.write_bytes(_CLOCK_MAGIC + _CLOCK_TIME.pack(start_s))
+        os.replace(tmp, path)  # a reader never sees a half-written file
+        return cls.open(path)
+
+    @classmethod
+    def open(cls, path: str | Path) -> SharedClock:
+        """Map the clock file at ``path``; :class:`ClockFileError` if it is not one."""
+        path = Path(path)
+        try:
+            fd = os.open(path, os.O_RDWR)
+        except OSError as err:
+            raise ClockFileError(f"{path}: cannot open the clock file: "
+                                 f"{err.strerror or err}") from None
+        try:
+            if os.fstat(fd).st_size != _CLOCK_SIZE:
+                raise ClockFileError(f"{path}: not a polyslam clock file "
+                                     f"(size {os.fstat(fd).st_size}, expected {_CLOCK_SIZE})")
+            mapped = mmap.mmap(fd, _CLOCK_SIZE)
+        finally:
+            os.close(fd)
+        if mapped[:len(_CLOCK_MAGIC)] != _CLOCK_MAGIC:
+            mapped.close()
+            raise ClockFileError(f"{path}: not a polyslam clock file (bad magic)")
+        clock = cls(path, mapped)
+        now = clock.monotonic()
+        if not math.isfinite(now):
+            mapped.close()
+            raise ClockFileError(f"{path}: the clock reads {now!r}, not a finite time")
+        return clock
+
+    def monotonic(self) -> float:
+        return _CLOCK_TIME.unpack_from(self._map, len(_CLOCK_MAGIC))[0]
+
+    def advance_to(self, time_s: float) -> None:
+        """Move the time to ``time_s``; an earlier time leaves it where it is."""
+        if not math.isfinite(time_s):
+            raise ValueError(f"can only move to a finite time, got {time_s!r}")
+        if time_s > self.monotonic():
+            _CLOCK_TIME.pack_into(self._map, len(_CLOCK_MAGIC), time_s)
+
+    def advance(self, seconds: float) -> None:
+        """Move time forward by ``seconds`` (>= 0)."""
+        if not (math.isfinite(seconds) and seconds >= 0):
+            raise ValueError(f"can only advance by a finite amount >= 0, got {seconds!r}")
+        self.advance_to(self.monotonic() + seconds)
+
+    def sleep(self, seconds: float) -> None:
+        self.advance(max(0.0, seconds))
+
+    def close(self) -> None:
+        if not self._map.closed:
+            self._map.close()
+
+    def __enter__(self) -> SharedClock:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        now = "closed" if self._map.closed else f"now={self.monotonic():.6f}"
+        return f"SharedClock({str(self.path)!r}, {now})"

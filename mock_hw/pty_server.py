@@ -11,7 +11,12 @@ and go.  On a hang-up fault it closes the pseudo-terminal (clients get ``EIO``),
 ``hangup_s`` and opens a new one -- possibly under a new path (Linux reuses free
 ``/dev/pts`` numbers), announced through ``on_device``; with
 ``link`` set, a symbolic link is pointed at the current device (atomically), so a client
-that reopens the link path reconnects.  The emulator needs a real-time clock here.
+that reopens the link path reconnects.
+
+The emulator's clock is real time (:class:`~mock_hw.clock.SystemClock`) or a
+:class:`~mock_hw.clock.SharedClock` that the client follows too (lockstep): the server then
+does not wait for a reply to be due, it moves the shared time on to the instant the reply's
+last byte arrives and writes it at once.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ import tty
 from collections.abc import Callable
 from pathlib import Path
 
-from mock_hw.clock import ManualClock
+from mock_hw.clock import ManualClock, SharedClock
 from mock_hw.emulator import Khepera3Emulator
 
 log = logging.getLogger(__name__)
@@ -38,7 +43,8 @@ class PtyServer:
     Parameters
     ----------
     emulator
-        The device; its clock must be real time (not a :class:`~mock_hw.clock.ManualClock`).
+        The device; its clock is real time or a :class:`~mock_hw.clock.SharedClock` (not a
+        :class:`~mock_hw.clock.ManualClock`: no other process could follow it).
     link
         Optional path of a symbolic link kept pointing at the current device.
     on_device
@@ -55,8 +61,8 @@ class PtyServer:
                  on_device: Callable[[str], None] | None = None, poll_s: float = 0.05,
                  powered: threading.Event | None = None) -> None:
         if isinstance(emulator.clock, ManualClock):
-            raise ValueError("a pseudo-terminal runs in real time: give the emulator a "
-                             "SystemClock, not a ManualClock")
+            raise ValueError("a pseudo-terminal's client cannot follow a ManualClock: give the "
+                             "emulator a SystemClock or a SharedClock")
         self.emulator = emulator
         self.link = Path(link) if link is not None else None
         self.on_device = on_device
@@ -142,6 +148,7 @@ class PtyServer:
         if self._master is None:
             self.open()
         clock = self.emulator.clock
+        lockstep = isinstance(clock, SharedClock)
         pending = bytearray()  # due reply bytes the terminal did not take yet
         while True:
             if self.emulator.hung_up:
@@ -150,6 +157,8 @@ class PtyServer:
                     return
             master = self._master
             pending += self.emulator.take_output()
+            if lockstep:
+                pending += self._take_output_in_lockstep(clock)
             if pending:
                 try:
                     del pending[:os.write(master, pending)]
@@ -176,6 +185,19 @@ class PtyServer:
                     self.unpowered_bytes += len(data)
                     continue
                 self.emulator.receive(data)
+
+    def _take_output_in_lockstep(self, clock: SharedClock) -> bytes:
+        """All pending reply bytes, the shared time moved on to the last one's arrival.
+
+        The client is blocked reading this reply, so nobody else moves the clock now."""
+        out = bytearray()
+        while (due := self.emulator.next_output_time()) is not None:
+            clock.advance_to(due)
+            chunk = self.emulator.take_output()
+            if not chunk:  # nothing came due (cannot happen; never spin on it)
+                break
+            out += chunk
+        return bytes(out)
 
     def _hang_up(self) -> bool:
         """Close the terminal, wait for the device to come back, open a new one."""

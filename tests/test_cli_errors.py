@@ -32,6 +32,8 @@ INPUTS = {
     "robot_bad_table.toml": (GOOD_ROBOT + "[slma]\nx = 1\n").encode(),
     "robot_bad_key.toml": GOOD_ROBOT.replace("[state]", "[state]\ndirectory = 'x'").encode(),
     "a_file": b"x\n",
+    "robot.toml": GOOD_ROBOT.encode(),
+    "bad.clock": b"polyslam-clock-1" + b"\xff" * 8,  # the magic, then a NaN
     "status.json": json.dumps({"format": "polyslam-status", "version": 1}).encode(),
     "empty.log": b"",
     "team.key": b"%064x\n" % 7,
@@ -144,6 +146,14 @@ CASES = [
      "WHEELBASE_M must be > 0"),
     ("replay-log-empty", ["replay", "log", "empty.log"], "empty.log: empty"),
     ("status-not-json", ["status", "--file", "a_file"], "a_file: cannot read the status"),
+    ("mock-serial-sim-clock-a-file", ["mock-serial", "--robot", "r1", "--sim-clock", "a_file"],
+     "--sim-clock: 'a_file' exists and is not a clock file"),
+    ("run-sim-clock-missing", ["run", "--config", "robot.toml", "--sim-clock", "no.clock"],
+     "no.clock: cannot open the clock file"),
+    ("run-sim-clock-a-file", ["run", "--config", "robot.toml", "--sim-clock", "a_file"],
+     "a_file: not a polyslam clock file (size 2, expected 24)"),
+    ("run-sim-clock-nan", ["run", "--config", "robot.toml", "--sim-clock", "bad.clock"],
+     "bad.clock: the clock reads nan, not a finite time"),
 ]
 
 

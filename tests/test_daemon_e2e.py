@@ -1,13 +1,16 @@
 """End to end: ``polyslam run`` as its own process against the emulated robot on a real
-pseudo-terminal, time-scaled (emulator x20, period 50 ms, so one period is one emulated
-second as in the paper).  Byte pacing is off here: paced at x20 the reads would span half
-an emulated second, skewing ranges against odometry (see firmware_bridge/stack_bench.py,
-which measures the paced link).
+pseudo-terminal.  The map test runs on a clock the two processes share (lockstep, at the
+robot's own rates) and so gives the same result on any machine; the others run in real
+time, time-scaled (emulator x20 or x5, one period one emulated second as in the paper).
+Byte pacing is off in those: paced at x20 the reads would span half an emulated second,
+skewing ranges against odometry (see firmware_bridge/stack_bench.py, which measures the
+paced link).
 
 Every subprocess runs under a timeout and is killed in a finalizer."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import random
@@ -19,16 +22,20 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
+import serial
+from daemon_fixtures import make_daemon
 
 from firmware_bridge import cli
 from firmware_bridge.daemon.config import load_daemon_config
 from firmware_bridge.daemon.state import StateStore
 from firmware_bridge.daemon.steplog import replay_log
 from firmware_bridge.stack_bench import MockSerialProcess
-from mock_hw.clock import SystemClock
+from mock_hw.clock import SharedClock, SystemClock
 from mock_hw.emulator import EmulatorSettings, FaultSettings, Khepera3Emulator
 from mock_hw.pty_server import PtyServer
+from mock_hw.urlhandler import register_url_handler
 from mock_hw.world import load_world
 from slam_core import metrics, snapshot
 from slam_core.geometry import transform_points
@@ -37,11 +44,10 @@ pytestmark = pytest.mark.skipif(not hasattr(os, "openpty"), reason="needs pseudo
 
 SCALE = 20
 PERIOD_S = 1.0 / SCALE
-# The two tests that judge the map run at x5: whatever the machine's load delays (a reply,
-# a wake-up, a command at a schedule's switch) is that many times longer in emulated time.
-# The daemon carries the odometry on to the ranges' time at the step's rate, but a command
-# sent late is a true path the plan did not ask for.  At x20 with a CPU-bound process beside
-# it the fault-free run mapped 0.091 m once in 8 (the bound is 0.07); see the closing note.
+# The real-time test that judges the map runs at x5: whatever the machine's load delays (a
+# reply, a wake-up, a command at a schedule's switch) is that many times longer in emulated
+# time.  The daemon carries the odometry on to the ranges' time at the step's rate, but a
+# command sent late is a true path the plan did not ask for.
 MAP_SCALE = 5
 MAP_LOOP = {"period_s": str(1.0 / MAP_SCALE)}
 STOP = b"D,l0,l0"
@@ -140,6 +146,10 @@ def wait_for(predicate, timeout_s: float, what: str, daemon: DaemonProcess | Non
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
+def snapshot_digest(state_dir: Path) -> str:
+    return snapshot.decode((state_dir / "snapshot.bin").read_bytes())[1]["digest"]
+
+
 def final_state(config: Path):
     cfg = load_daemon_config(config)
     data = (cfg.state.dir / "snapshot.bin").read_bytes()
@@ -184,31 +194,43 @@ def notify_socket():
 
 
 def test_maps_the_paper_arena_over_a_pty(tmp_path, spawn, notify_socket, capsys):
+    """The whole stack on a clock shared by the two processes (lockstep, mock_hw.clock
+    .SharedClock), at the robot's own rates: 1 s periods, 115200-baud byte timing.  What the
+    robot does then depends on the bytes alone, not on how loaded the machine is: the run
+    ends in exactly the state the same daemon reaches in process on a virtual clock."""
     start_daemon, start_emulator = spawn
-    link = tmp_path / "k3"
-    emulator = start_emulator(emulator_args(scale=MAP_SCALE), link)
-    # no faults are injected: a reply comes late only because the machine is loaded (with a
-    # CPU-bound process beside it, 53 of ~600 replies took over 30 ms); 1 s is late for sure
-    config = robot_config(tmp_path, str(link), serial={"timeout_s": "1.0"}, loop=MAP_LOOP)
+    link, clock_file = tmp_path / "k3", tmp_path / "clock"
+    emulator = start_emulator(["--world", "paper-ideal", "--robot", "r3", "--seed", "3",
+                               "--sim-clock", str(clock_file)], link)
+    # the emulator answers at once on the wall clock: 1 s is late for sure
+    config = robot_config(tmp_path, str(link), serial={"timeout_s": "1.0"},
+                          loop={"period_s": "1.0"})
     messages, address = notify_socket
-    daemon = start_daemon(config, env={"NOTIFY_SOCKET": address, "WATCHDOG_USEC": "3000000"})
-    assert daemon.wait(timeout_s=150) == 0, daemon.stderr  # 40 s of periods
-    assert "(plan finished)" in daemon.stderr
+    daemon = start_daemon(config, "--sim-clock", str(clock_file),
+                          env={"NOTIFY_SOCKET": address, "WATCHDOG_USEC": "3000000"})
+    assert daemon.wait(timeout_s=120) == 0, daemon.stderr  # ~2 s of wall time when idle
+    assert "on simulated time" in daemon.stderr and "(plan finished)" in daemon.stderr
 
     cfg, slam, meta = final_state(config)
-    # 201 rows of the schedule; on a loaded machine some periods are skipped by overruns
-    # (the robot drove the previous command through them), one step fewer for each (the
-    # last skip may run past the end of the schedule)
-    skipped = meta["counters"]["plan_skipped_periods"]
-    assert slam.step_count <= 201 <= slam.step_count + skipped
-    assert slam.landmarks.count >= 8
-    assert f"stopped at step {slam.step_count} (plan finished)" in daemon.stderr
-    nu = map_error(slam)
-    # one run; paper-ideal's simulation gives r3 nu 0.031 m mean, p95 0.057 m over 100 seeds
-    # (issue 12: the encoders stopped seeing the slip; before: 0.017 m, bound 0.04)
-    assert nu < 0.07, nu
+    assert slam.step_count == 201  # 200 schedule rows, measured by steps 2..201
     counters = meta["counters"]
     assert counters["timeouts"] == 0 and counters["missed_periods"] == 0
+    assert counters["plan_skipped_periods"] == 0
+    assert "stopped at step 201 (plan finished)" in daemon.stderr
+    assert slam.landmarks.count >= 8
+    # seed 3 maps 0.035 m; paper-ideal's simulation gives r3 nu 0.031 m mean, p95 0.057 m
+    # over 100 seeds (tests/test_daemon_loop.py asserts the daemon's accuracy over seeds)
+    assert map_error(slam) < 0.07
+
+    # the same daemon in process against the same emulated robot on a virtual clock
+    register_url_handler()
+    port = serial.serial_for_url("k3emu://paper-ideal?robot=r3&clock=virtual&pace=1&seed=3",
+                                 baudrate=115200, timeout=1.0)
+    reference = make_daemon(dataclasses.replace(
+        cfg, state=dataclasses.replace(cfg.state, dir=tmp_path / "in-process")), port)
+    assert reference.run() == "plan finished"
+    assert meta["digest"] == snapshot_digest(tmp_path / "in-process")
+    assert np.array_equal(slam.ekf.x, reference.slam.ekf.x)
 
     # the receiver thread takes the last datagrams (it may be slow on a loaded machine)
     wait_for(lambda: any("STOPPING=1" in m for m in messages), 10, "STOPPING=1")
@@ -216,7 +238,6 @@ def test_maps_the_paper_arena_over_a_pty(tmp_path, spawn, notify_socket, capsys)
     # READY=1 once the state is loaded, before the robot answers: systemd's watchdog,
     # armed at READY, covers the wait for the robot too
     assert ready == 0 and messages[0].startswith("READY=1\nSTATUS=waiting for the robot")
-    # one per period that ran (skipped periods send none)
     assert sum(m == "WATCHDOG=1" for m in messages[ready:]) >= slam.step_count
     assert "STOPPING=1" in messages[-1]
 
@@ -229,6 +250,7 @@ def test_maps_the_paper_arena_over_a_pty(tmp_path, spawn, notify_socket, capsys)
     assert "not running" in out and f"step {slam.step_count}" in out
     assert f"{slam.landmarks.count} landmarks" in out
     assert emulator.stop() == 0
+    assert SharedClock.open(clock_file).monotonic() == port.clock.monotonic()
 
 
 def test_injected_faults_are_survived_and_counted(tmp_path, spawn):

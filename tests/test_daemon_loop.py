@@ -13,13 +13,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import serial
+from daemon_fixtures import make_daemon
 
-from drivers.khepera3 import FirmwareVersion, Khepera3, LinkSettings
+from drivers.khepera3 import FirmwareVersion
 from drivers.units import units_for_firmware
 from firmware_bridge.daemon.config import DaemonConfig, config_from_document
-from firmware_bridge.daemon.link import RobotLink
 from firmware_bridge.daemon.loop import Daemon
-from firmware_bridge.daemon.notify import SystemdNotifier
 from firmware_bridge.daemon.steplog import read_log, replay_log
 from mock_hw.urlhandler import register_url_handler
 from mock_hw.world import load_world
@@ -47,13 +46,6 @@ def open_port(robot: str = "r3", options: str = "") -> serial.SerialBase:
     register_url_handler()
     url = f"k3emu://paper-ideal?robot={robot}&clock=virtual&pace=0&seed=1{options}"
     return serial.serial_for_url(url, baudrate=115200, timeout=0.2)
-
-
-def make_daemon(cfg: DaemonConfig, port: serial.SerialBase, **kwargs) -> Daemon:
-    settings = LinkSettings(timeout_s=cfg.serial.timeout_s, retries=cfg.serial.retries)
-    link = RobotLink(cfg.serial, cfg.sensors, clock=port.clock.monotonic,
-                     open_driver=lambda: Khepera3(port, settings))
-    return Daemon(cfg, clock=port.clock, link=link, notifier=SystemdNotifier({}), **kwargs)
 
 
 def commands(port) -> list[bytes]:

@@ -30,6 +30,11 @@ The first line of standard output is the device path (e.g. /dev/pts/7); open it 
 115200 8N1 with any serial program, e.g. Khepera3("/dev/pts/7").  After an injected
 hang-up a new device is opened and its path printed on a new line (use --link for a
 stable path).  Serves until SIGINT or SIGTERM; exit status 0.
+
+With --sim-clock FILE the robot runs on simulated time instead of the wall clock: FILE is
+created holding time 0, and `polyslam run --sim-clock FILE` follows it (lockstep: the
+daemon's waits and the robot's replies move the time, so a run is the same however loaded
+the machine is).  For tests of the whole stack, never on a robot.
 """
 
 EPILOG = """\
@@ -52,6 +57,23 @@ def _link_path(text: str) -> Path:
         raise argparse.ArgumentTypeError(f"directory {str(parent)!r} does not exist")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise argparse.ArgumentTypeError(f"directory {str(parent)!r} is not writable")
+    return path
+
+
+def _clock_path(text: str) -> Path:
+    """--sim-clock FILE: a new file, or an old clock file, in an existing directory."""
+    from mock_hw.clock import ClockFileError, SharedClock
+
+    path = Path(text)
+    if path.exists() or path.is_symlink():
+        try:
+            SharedClock.open(path).close()
+        except ClockFileError:
+            raise argparse.ArgumentTypeError(f"{text!r} exists and is not a clock file "
+                                             "(refusing to replace it)") from None
+    if not path.absolute().parent.is_dir():
+        raise argparse.ArgumentTypeError(f"directory {str(path.absolute().parent)!r} "
+                                         "does not exist")
     return path
 
 
@@ -87,6 +109,9 @@ def register(sub: Any) -> None:
                         help="firmware processing time before each reply (default: 0)")
     parser.add_argument("--link", metavar="PATH", default=None, type=_link_path,
                         help="keep a symbolic link at PATH pointing to the current device")
+    parser.add_argument("--sim-clock", metavar="FILE", default=None, type=_clock_path,
+                        help="run on simulated time kept in FILE (created; replaced if it is "
+                             "a clock file already) instead of the wall clock")
     faults = parser.add_argument_group("fault injection (probability per reply)")
     faults.add_argument("--drop", type=probability, default=0.0, metavar="P",
                         help="the reply is never sent")
@@ -112,6 +137,7 @@ def register(sub: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from mock_hw.clock import SharedClock, SystemClock
     from mock_hw.emulator import EmulatorSettings, FaultSettings, Khepera3Emulator
     from mock_hw.pty_server import PtyServer
     from mock_hw.world import load_world
@@ -126,8 +152,13 @@ def run(args: argparse.Namespace) -> int:
                            split_gap_s=args.split_gap_ms / 1000.0, delay=args.delay,
                            delay_s=args.delay_ms / 1000.0, garbage=args.garbage,
                            hangup=args.hangup, hangup_s=args.hangup_ms / 1000.0)
+    try:
+        clock = SharedClock.create(args.sim_clock) if args.sim_clock else SystemClock()
+    except OSError as err:
+        raise UsageError(f"cannot create the clock file: {err.strerror or err}: "
+                         f"{args.sim_clock}") from None
     emulator = Khepera3Emulator(world, args.robot, settings=settings, faults=faults,
-                                seed=args.seed)
+                                seed=args.seed, clock=clock)
 
     def announce(path: str) -> None:
         print(path, flush=True)

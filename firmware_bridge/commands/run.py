@@ -40,6 +40,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--max-steps", type=non_negative_int, default=None, metavar="N",
                    help="stop once the map has N steps (overrides [loop] max_steps)")
     add_rerun_option(p)
+    p.add_argument("--sim-clock", metavar="FILE", type=Path, default=None,
+                   help="follow the simulated time in FILE (made by `polyslam mock-serial "
+                        "--sim-clock`) instead of the wall clock: for tests of the whole "
+                        "stack against the emulator, never on a robot")
     p.add_argument("--check", action="store_true",
                    help="only validate the configuration and the team key file, print a "
                         "summary and exit")
@@ -61,8 +65,16 @@ def run(args: argparse.Namespace) -> int:
         return 0
     if args.verbose == 0 and not args.quiet:  # the daemon's state changes are worth a line
         logging.getLogger("firmware_bridge.daemon").setLevel(logging.INFO)
+    clock = None
+    if args.sim_clock is not None:
+        from mock_hw.clock import SharedClock
+
+        clock = SharedClock.open(args.sim_clock)  # ClockFileError -> exit 2 (cli.main)
+        logging.getLogger("firmware_bridge.daemon").warning(
+            "%s: on simulated time from %s (a test run, not a robot)", cfg.robot_id,
+            args.sim_clock)
     try:
-        daemon = Daemon(cfg)
+        daemon = Daemon(cfg, clock=clock)
     except BaseException:  # e.g. an unusable team key: the robot must not keep moving
         stop_after_failed_start(cfg)
         raise
@@ -84,6 +96,8 @@ def run(args: argparse.Namespace) -> int:
             signal.signal(sig, handler)
         if live is not None:
             live.close(daemon.slam)
+        if clock is not None:
+            clock.close()
     print(f"polyslam run: {cfg.robot_id} stopped at step {daemon.slam.step_count} ({reason})",
           file=sys.stderr)
     return 0
