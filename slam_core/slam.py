@@ -149,18 +149,7 @@ class PolySlam:
             return rep
         z = z[sensors]
         origins, phis = self._rays(sensors)
-        points = np.empty((k, 2))
-        np.multiply(z, np.cos(phis), out=points[:, 0])
-        np.multiply(z, np.sin(phis), out=points[:, 1])
-        points += origins
         n = lm.count
-        if n:
-            err = lm.approximation_error(points, ekf.x[3:])
-            best = np.argmin(err, axis=1)
-            eps = err[self._row_index[:k], best]
-        else:
-            best = np.zeros(k, np.int64)
-            eps = np.full(k, np.inf)
 
         # --- EKF update with the well-approximated ranges, all rows at once
         if cfg.association != "euclidean" and n:
@@ -172,6 +161,9 @@ class PolySlam:
             near, best, eps = self._update_beam(sensors, z, origins, phis, window, rep)
             good = extend = near.nonzero()[0][:0]
         else:
+            # the paper's association: each axis point's nearest landmark (the two branches
+            # above make their own, at the posterior pose)
+            best, eps = self._nearest_landmarks(origins, phis, z)
             near = eps <= rho
             good = near.nonzero()[0]
             extend = good[:0]
@@ -303,10 +295,8 @@ class PolySlam:
                                      cfg.confirm_min_support)
             associated[res.beams] = True
         origins, phis = self._rays(sensors)
-        points = origins + z[:, None] * np.stack([np.cos(phis), np.sin(phis)], 1)
-        err = lm.approximation_error(points, ekf.x[3:])
-        best = np.argmin(err, axis=1)
-        return associated, best, err[np.arange(len(sensors)), best]
+        best, eps = self._nearest_landmarks(origins, phis, z)
+        return associated, best, eps
 
     def _align_to_map(self, sensors: np.ndarray, z: np.ndarray, rep: StepReport
                       ) -> np.ndarray | None:
@@ -404,11 +394,27 @@ class PolySlam:
                 rep.nis, rep.nis_dof = ekf.last_nis, ekf.last_dof
                 lifecycle.record_support(lm, slot[r][accepted], self.step_count,
                                          cfg.confirm_min_support)
+        if consumed.all():  # nothing for extraction: best and eps are not looked at
+            return consumed, np.zeros(k, np.int64), np.full(k, np.inf)
         origins, phis = self._rays(sensors)
-        points = origins + z[:, None] * np.stack([np.cos(phis), np.sin(phis)], 1)
-        err = lm.approximation_error(points, ekf.x[3:])
+        best, eps = self._nearest_landmarks(origins, phis, z)
+        return consumed, best, eps
+
+    def _nearest_landmarks(self, origins: np.ndarray, phis: np.ndarray, z: np.ndarray
+                           ) -> tuple[np.ndarray, np.ndarray]:
+        """Each ray's axis point (origin + z along the heading): the landmark of least
+        approximation error and that error, ``(best (k,), eps (k,))`` (0 and inf when the
+        map is empty)."""
+        k, lm = len(z), self.landmarks
+        if not lm.count:
+            return np.zeros(k, np.int64), np.full(k, np.inf)
+        points = np.empty((k, 2))
+        np.multiply(z, np.cos(phis), out=points[:, 0])
+        np.multiply(z, np.sin(phis), out=points[:, 1])
+        points += origins
+        err = lm.approximation_error(points, self.ekf.x[3:])
         best = np.argmin(err, axis=1)
-        return consumed, best, err[np.arange(k), best]
+        return best, err[self._row_index[:k], best]
 
     def _candidate_rows(self, sensors: np.ndarray, z: np.ndarray, window_m: float
                         ) -> tuple[Rows, np.ndarray]:
