@@ -43,17 +43,59 @@ def _eval(coeffs: list[float], w: float) -> tuple[float, float, float]:
     return val, der, der2
 
 
+class CurveSamples:
+    """What :func:`first_echo` needs of one landmark whatever the sensor: its curve at
+    ``_SAMPLES`` equally spaced abscissae over the domain, and for each interval between two
+    samples a disc holding every curve point over it (centre ``cu, cv``, radius ``rad``:
+    half the chord plus the chord's sag bound ``h^2 max|p''| / 8``, a little enlarged for
+    rounding).  Computed once per landmark and step, shared by the beams that look at it."""
+
+    __slots__ = ("us", "vs", "cu", "cv", "rad")
+
+    def __init__(self, coeffs: list[float], xi_ref: float, c0: float, lo: float, hi: float
+                 ) -> None:
+        span = hi - lo
+        us, vs = [], []
+        for j in range(_SAMPLES):
+            u = lo + span * j / (_SAMPLES - 1)
+            w = u - xi_ref
+            val = 0.0
+            for b in coeffs:  # Horner, the value alone (as _eval computes it)
+                val = val * w + b
+            us.append(u)
+            vs.append(val * w + c0)
+        self.us, self.vs = us, vs
+        # |p''| over the domain: bounded term by term at the largest |w|
+        w_max = max(abs(lo - xi_ref), abs(hi - xi_ref))
+        m, curv, power = len(coeffs), 0.0, 1.0
+        for i in range(m - 2, -1, -1):  # coeffs[i] multiplies w^(m - i)
+            e = m - i
+            curv += e * (e - 1) * abs(coeffs[i]) * power
+            power *= w_max
+        h = span / (_SAMPLES - 1)
+        sag = 0.125 * h * h * curv
+        self.cu = [0.5 * (us[j] + us[j + 1]) for j in range(_SAMPLES - 1)]
+        self.cv = [0.5 * (vs[j] + vs[j + 1]) for j in range(_SAMPLES - 1)]
+        self.rad = [0.5 * math.hypot(us[j + 1] - us[j], vs[j + 1] - vs[j]) * (1.0 + 1e-9)
+                    + sag * (1.0 + 1e-9) + _SLACK_M for j in range(_SAMPLES - 1)]
+
+
+_SLACK_M = 1e-9
+"""Added to the discs' radii: far more than the rounding of the curve's values."""
+
+
 def first_echo(axis: int, xi_ref: float, coeffs: list[float], c0: float, lo: float,
                hi: float, o1: float, o2: float, phi: float, cos_half: float, half_rad: float,
-               cos_spec: float, corner_ends: bool = True
+               cos_spec: float, corner_ends: bool = True, samples: CurveSamples | None = None
                ) -> tuple[float, float, float, float, float, int] | None:
     """Predicted first echo of the sensor at world ``(o1, o2)`` with axis heading ``phi``
     (rad) from the landmark ``v = c0 + sum b (u - xi_ref)^j`` on ``u in [lo, hi]`` of
     variate ``axis``.
 
-    ``cos_half`` = cos(alpha), ``half_rad`` = alpha, ``cos_spec`` = cos(beta).  Returns
-    ``(r, dr/do1, dr/do2, dr/dphi, dr/dc0, kind)`` or ``None`` when the landmark sends
-    nothing back into this beam.
+    ``cos_half`` = cos(alpha), ``half_rad`` = alpha, ``cos_spec`` = cos(beta);
+    ``samples``: the landmark's :class:`CurveSamples` when the caller has them (the same
+    values are computed otherwise).  Returns ``(r, dr/do1, dr/do2, dr/dphi, dr/dc0,
+    kind)`` or ``None`` when the landmark sends nothing back into this beam.
     """
     if axis == 0:
         ou, ov = o1, o2
@@ -62,24 +104,21 @@ def first_echo(axis: int, xi_ref: float, coeffs: list[float], c0: float, lo: flo
         ou, ov = o2, o1
         du, dv = math.sin(phi), math.cos(phi)
     best: tuple[float, float, float, float, float, int] | None = None
+    if samples is None:
+        samples = CurveSamples(coeffs, xi_ref, c0, lo, hi)
+    us, vs = samples.us, samples.vs
 
     # --- nearest curve point over the domain: samples, then Newton on the stationarity
     # condition f(u) = (u - ou) + (p(u) - ov) p'(u) = 0 inside the bracketing samples
     span = hi - lo
     j_best, d_best = 0, math.inf
-    us, vs = [], []
     for j in range(_SAMPLES):
-        u = lo + span * j / (_SAMPLES - 1)
-        val, _, _ = _eval(coeffs, u - xi_ref)
-        v = val + c0
-        us.append(u)
-        vs.append(v)
-        d = (u - ou) ** 2 + (v - ov) ** 2
+        d = (us[j] - ou) ** 2 + (vs[j] - ov) ** 2
         if d < d_best:
             j_best, d_best = j, d
     a = lo + span * max(j_best - 1, 0) / (_SAMPLES - 1)
     b = lo + span * min(j_best + 1, _SAMPLES - 1) / (_SAMPLES - 1)
-    u = lo + span * j_best / (_SAMPLES - 1)
+    u = us[j_best]
     kind = FOOT
     for _ in range(12):
         val, der, der2 = _eval(coeffs, u - xi_ref)
@@ -127,7 +166,8 @@ def first_echo(axis: int, xi_ref: float, coeffs: list[float], c0: float, lo: flo
         else:
             eu_d, ev_d = math.sin(psi), math.cos(psi)
             deu, dev = ev_d, -eu_d
-        hit = _ray_cross(coeffs, xi_ref, c0, us, vs, ou, ov, eu_d, ev_d)
+        hit = _ray_cross(coeffs, xi_ref, c0, samples, ou, ov, eu_d, ev_d,
+                         math.inf if best is None else best[0])
         if hit is None:
             continue
         t, slope = hit
@@ -145,24 +185,40 @@ def first_echo(axis: int, xi_ref: float, coeffs: list[float], c0: float, lo: flo
     return best
 
 
-def _ray_cross(coeffs: list[float], xi_ref: float, c0: float, us: list[float],
-               vs: list[float], ou: float, ov: float, du: float, dv: float
+def _ray_cross(coeffs: list[float], xi_ref: float, c0: float, samples: CurveSamples,
+               ou: float, ov: float, du: float, dv: float, t_max: float = math.inf
                ) -> tuple[float, float] | None:
-    """Nearest t > 0 where the ray o + t d crosses the curve between two of its samples
-    (``us``, ``vs``), and p' there; None when it crosses none.  The crossing is where
+    """Nearest t > 0 where the ray o + t d crosses the curve between two of its samples,
+    and p' there; None when it crosses none.  The crossing is where
     c(u) = d_u (p(u) - o_v) - d_v (u - o_u) changes sign, refined by safeguarded secant
-    steps (a double crossing between two samples is missed)."""
+    steps (a double crossing between two samples is missed).
+
+    A sign change is not refined when the interval's disc (:class:`CurveSamples`) lies
+    wholly behind the origin along d (its t would be <= 0) or beyond ``t_max`` and the
+    nearest crossing so far (it could not be the answer, nor a first echo nearer than
+    ``t_max``): whatever the refinement's outcome the answer is the same, for less work.
+    """
+    us, vs, cus, cvs, rads = samples.us, samples.vs, samples.cu, samples.cv, samples.rad
     best = None
     c_prev = du * (vs[0] - ov) - dv * (us[0] - ou)
     for j in range(1, len(us)):
         c_next = du * (vs[j] - ov) - dv * (us[j] - ou)
         if (c_prev <= 0.0) != (c_next <= 0.0):
+            t_mid = du * (cus[j - 1] - ou) + dv * (cvs[j - 1] - ov)
+            rad = rads[j - 1]
+            if t_mid + rad <= 0.0 or t_mid - rad > (t_max if best is None
+                                                     else min(t_max, best[0])):
+                c_prev = c_next
+                continue
             a, b, ca, cb = us[j - 1], us[j], c_prev, c_next
             u = a
             for _ in range(30):
                 u = b - cb * (b - a) / (cb - ca) if cb != ca else 0.5 * (a + b)
-                val, _, _ = _eval(coeffs, u - xi_ref)
-                cu = du * (val + c0 - ov) - dv * (u - ou)
+                w = u - xi_ref
+                val = 0.0
+                for coef in coeffs:  # Horner, the value alone (as _eval computes it)
+                    val = val * w + coef
+                cu = du * (val * w + c0 - ov) - dv * (u - ou)
                 if abs(cu) < 1e-12:
                     break
                 # keep the bracket (Illinois: halve the stale end's value)

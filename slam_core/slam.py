@@ -22,7 +22,7 @@ import numpy as np
 
 from slam_core import lifecycle
 from slam_core.association import Rows, chi2_gates
-from slam_core.beam_model import first_echo
+from slam_core.beam_model import CurveSamples, first_echo
 from slam_core.clusters import ClusterSet
 from slam_core.config import SlamConfig
 from slam_core.consistency import NisMonitor
@@ -512,14 +512,20 @@ class PolySlam:
                    lm.domain[slots].tolist(), origins.tolist(), phis.tolist(), z.tolist(),
                    self._sensor_xy[sensors].tolist(), sensors.tolist(), strict=True)
         half, cos_half, cos_spec = self._half, self._cos_half, self._cos_spec
+        curves: dict[int, CurveSamples] = {}  # a landmark's samples, shared by the beams
+        slot_list = slots.tolist()
         for i, (axis, xi_ref, coeffs, c0, (lo, hi), (o1, o2), phi, zi, (sx, sy), sensor) in \
                 enumerate(rows):
             do1_dth = -sx * sin_th - sy * cos_th
             do2_dth = sx * cos_th - sy * sin_th
             if half[sensor] > 0.0:
+                slot = slot_list[i]
+                samples = curves.get(slot)
+                if samples is None:
+                    samples = curves[slot] = CurveSamples(coeffs, xi_ref, c0, lo, hi)
                 echo = first_echo(axis, xi_ref, coeffs, c0, lo, hi, o1, o2, phi,
                                   cos_half[sensor], half[sensor], cos_spec[sensor],
-                                  self.config.corner_ends)
+                                  self.config.corner_ends, samples)
                 if echo is None:
                     continue
                 t, dt_d1, dt_d2, dt_dphi, H_c0[i], _ = echo

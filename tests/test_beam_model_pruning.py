@@ -1,0 +1,57 @@
+"""The beam model's shortcuts (slam_core/beam_model.py) change nothing: a landmark's curve
+samples shared between beams, and crossings of a cone edge not refined when their
+interval's disc shows they cannot be the answer, give exactly the first echo of the full
+computation.  Property tests against the unpruned path (discs of infinite radius prune
+nothing) on random cubics, sensors and beams."""
+
+import math
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from slam_core.beam_model import _SAMPLES, CurveSamples, _eval, first_echo
+
+coef = st.floats(-2.0, 2.0, allow_nan=False, allow_infinity=False)
+coord = st.floats(-4.0, 4.0, allow_nan=False, allow_infinity=False)
+curves = st.tuples(st.integers(0, 1), st.lists(coef, min_size=1, max_size=5), coef,
+                   st.floats(-3.0, 3.0), st.floats(0.05, 4.0), st.floats(-1.0, 1.0))
+sensors = st.tuples(coord, coord, st.floats(-math.pi, math.pi),
+                    st.floats(math.radians(1.0), math.radians(40.0)),
+                    st.floats(math.radians(5.0), math.radians(80.0)), st.booleans())
+
+
+def unpruned(samples: CurveSamples) -> CurveSamples:
+    full = CurveSamples.__new__(CurveSamples)
+    full.us, full.vs, full.cu, full.cv = samples.us, samples.vs, samples.cu, samples.cv
+    full.rad = [math.inf] * len(samples.rad)
+    return full
+
+
+@settings(max_examples=400, deadline=None)
+@given(curves, sensors)
+def test_pruned_first_echo_equals_the_full_computation(curve, sensor):
+    axis, coeffs, c0, lo, width, shift = curve
+    hi = lo + width
+    xi_ref = lo + shift * width
+    o1, o2, phi, half, spec, corner_ends = sensor
+    args = (axis, xi_ref, coeffs, c0, lo, hi, o1, o2, phi, math.cos(half), half,
+            math.cos(spec), corner_ends)
+    samples = CurveSamples(coeffs, xi_ref, c0, lo, hi)
+    # bit for bit, whether the samples are shared or made inside, pruned or not
+    assert first_echo(*args, samples) == first_echo(*args) == \
+        first_echo(*args, unpruned(samples))
+
+
+@settings(max_examples=300, deadline=None)
+@given(curves)
+def test_every_curve_point_lies_in_its_intervals_disc(curve):
+    _, coeffs, c0, lo, width, shift = curve
+    hi = lo + width
+    xi_ref = lo + shift * width
+    s = CurveSamples(coeffs, xi_ref, c0, lo, hi)
+    assert s.us[0] == lo and s.us[-1] == hi
+    for j in range(_SAMPLES - 1):
+        for f in (0.0, 0.1, 0.25, 0.5, 0.7, 0.9, 1.0):
+            u = s.us[j] + f * (s.us[j + 1] - s.us[j])
+            v = _eval(coeffs, u - xi_ref)[0] + c0
+            assert math.hypot(u - s.cu[j], v - s.cv[j]) <= s.rad[j]
