@@ -84,6 +84,13 @@ __all__ = [
 log = logging.getLogger(__name__)
 T = TypeVar("T")
 
+_WIRE_MARGIN = 1.2
+_WAKE_SLACK_S = 3e-4
+"""A wait for bytes on the wire sleeps their time x ``_WIRE_MARGIN`` + ``_WAKE_SLACK_S``:
+waking a little late costs latency only, waking before the line is complete costs a
+second wake-up (measured on the paced emulator: 1.8 wake-ups per command with no margin,
+1.2-1.4 with this one; each wake-up runs the driver on a cold cache)."""
+
 #: pyserial URL schemes served by polyslam's own handler packages, imported on first use.
 URL_HANDLERS = {"k3emu": "mock_hw.urlhandler"}
 
@@ -370,7 +377,7 @@ class Khepera3:
                 self.stats.stale_bytes += len(stale)
                 log.debug("%s: flushed stale input %r", self.name, stale)
             log.debug("%s: -> %r", self.name, request)
-            port.write(request)
+            self._write(port, request)
         except serial.SerialTimeoutException as err:
             raise KheperaTimeout(f"{self.name}: writing {request!r} timed out") from err
         except OSError as err:  # serial.SerialException is an OSError
@@ -378,14 +385,21 @@ class Khepera3:
         deadline = self._clock() + timeout_s
         received = bytearray()
         overflows = self._lines.overflows
+        # bytes still on the wire before the reply can be complete: the request and a reply
+        # as long as the last one to this letter (none known: wait for the first byte)
+        reply_bytes = self._reply_bytes.get(letter, 0)
+        to_come = len(request) + reply_bytes if reply_bytes else 0
         while True:
             remaining = deadline - self._clock()
             if remaining <= 0:
                 tail = f"; received {bytes(received[-160:])!r}" if received else ""
                 raise KheperaTimeout(
                     f"{self.name}: no reply to {request!r} within {timeout_s:.3f} s{tail}")
-            to_come = max(self._reply_bytes.get(letter, 16) - len(received), 4) if received else 0
             chunk = self._read_some(port, remaining, request, to_come)
+            # a begun reply: the rest of a line as long as the last one (at least 4 bytes);
+            # nothing yet (a slow answer): wait for its first byte
+            to_come = max((reply_bytes or 16) - len(received) - len(chunk), 4) \
+                if received or chunk else 0
             received += chunk
             for line in self._lines.feed(chunk):
                 if line.startswith(expected) or line == protocol.REJECTED:
@@ -415,19 +429,43 @@ class Khepera3:
                 f"{self.name}: reading the reply to {request!r} failed: {err}") from err
 
     def _read_tty(self, fd: int, remaining_s: float, to_come: int) -> bytes:
-        if to_come:  # the rest of the line is on the wire: one wake-up, not one per byte
-            pause = min(to_come * self._byte_s, remaining_s)
+        if to_come:
+            # the rest is on the wire: sleep until it should be here and read it at once,
+            # one wake-up (not one per byte, nor a select before a read that would not wait)
+            pause = min(to_come * self._byte_s * _WIRE_MARGIN + _WAKE_SLACK_S, remaining_s)
             time.sleep(pause)
             remaining_s -= pause
+            try:
+                # non-blocking, and with VMIN = 0 a tty with nothing to read returns b""
+                # (a hang-up too: the select below tells them apart)
+                data = os.read(fd, 4096)
+            except BlockingIOError:
+                data = b""
+            if data:
+                return data
         if not select.select([fd], [], [], max(remaining_s, 0.0))[0]:
             return b""
         try:
             data = os.read(fd, 4096)
-        except BlockingIOError:  # pyserial's descriptor is non-blocking
+        except BlockingIOError:
             return b""
         if not data:
             raise OSError("the device hung up (readable, but no data)")
         return data
+
+    def _write(self, port: serial.SerialBase, request: bytes) -> None:
+        """Send ``request``.  On a tty straight to the (non-blocking) descriptor: a request
+        fits the output buffer, so pyserial's wait for writability after every write (a
+        select per command) is only needed for what did not fit."""
+        if self._selectable:
+            try:
+                sent = os.write(port.fileno(), request)
+            except BlockingIOError:
+                sent = 0
+            if sent == len(request):
+                return
+            request = request[sent:]
+        port.write(request)
 
     def _ensure_open(self) -> serial.SerialBase:
         port = self._port
