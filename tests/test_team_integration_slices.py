@@ -237,3 +237,34 @@ def test_apply_before_the_preparation_is_done_is_refused():
     job.step()
     with pytest.raises(RuntimeError):
         job.apply(live)
+
+
+def test_what_a_service_call_spends_receiving_counts_against_its_slice(closing):
+    fr, net, hooks, slams = team(sharp_entries(12))
+    closing.append(hooks)
+    for r, det in fr.detections().items():
+        hooks[r].local_detection(det)
+    j = hooks[fr.j]
+    for call in range(4):  # both deltas out, j integrating l's
+        for r, hook in hooks.items():
+            hook.service(slams[r], 0.01 * call)
+    job = job_of(j)
+    assert job is not None and not job.done
+    ticks = itertools.count()
+    spent = [0.0]  # CPU the call spends receiving, on top of 1 ms per clock reading
+    j.rendezvous.cpu_clock = lambda: next(ticks) * 0.001 + spent[0]
+    real_poll = j.link.poll
+
+    def costly_poll(timeout_s):
+        spent[0] += 0.004  # more than the slice: nothing left for the integration
+        return real_poll(timeout_s)
+
+    units = []
+    for call, poll in enumerate((real_poll, costly_poll, real_poll)):
+        j.link.poll = poll
+        before = job.units_done
+        j.service(slams[fr.j], 0.05 + 0.01 * call)
+        units.append(job.units_done - before)
+    # a quiet call spends its slice (2-3 units at 1 ms a reading); a call whose receiving
+    # took the slice still advances by one unit, no more
+    assert units[0] >= 2 and units[2] >= 2 and units[1] == 1, units

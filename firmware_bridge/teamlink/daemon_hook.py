@@ -15,7 +15,8 @@
 of teammates, Hellos, MapDeltas, Acks, presence changes), runs the rendezvous state machine
 (:mod:`firmware_bridge.teamlink.rendezvous`) on the caller's thread -- the only thread that
 touches the filter -- and sends what it answers.  A received MapDelta is integrated over
-the following calls, a bounded slice of CPU each (``RendezvousConfig.integration_slice_s``),
+the following calls, a bounded slice of CPU each (``RendezvousConfig.integration_slice_s``,
+counted from the start of the call: what the call spent receiving counts against it),
 and merged in one of them, all or nothing; ``slam`` is updated in place, so the caller's
 reference stays valid.
 
@@ -175,6 +176,7 @@ class TeamHook:
         instant is somewhere inside it).  Recorded in :attr:`poses`.
         """
         t0 = time.perf_counter()
+        cpu0 = self.rendezvous.cpu_clock()  # the slice budget covers the whole call's work
         now = self.clock() if now_s is None else now_s
         if self.poses is not None and pose_time_s is not None:
             # on the wall clock, as the detections: this step's offset between the two
@@ -197,7 +199,8 @@ class TeamHook:
             else:
                 sent += self._send(self._handle(slam, item, now))
         self.detections.waiting = len(self._waiting)
-        sent += self._send(rdv.work(slam, now))  # received MapDeltas, a slice per period
+        # received MapDeltas: a slice per period, what this call did so far included
+        sent += self._send(rdv.work(slam, now, cpu_start_s=cpu0))
         rdv.tick(now)
         ended = tuple(rdv.take_ended())
         self.merges += sum(e.delta_applied for e in ended)

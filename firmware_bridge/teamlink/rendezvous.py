@@ -346,17 +346,20 @@ class Rendezvous:
             if now_s - at > self.config.hello_max_age_s:
                 del self._pending_hello[peer]
 
-    def work(self, slam: PolySlam, now_s: float) -> list[Outgoing]:
+    def work(self, slam: PolySlam, now_s: float, cpu_start_s: float | None = None
+             ) -> list[Outgoing]:
         """Advance the integrations of accepted MapDeltas: units of preparation until
-        ``integration_slice_s`` of :attr:`cpu_clock` is spent, at least one; or, when one
-        is prepared, its apply and nothing else.  Returns the Acks."""
+        ``integration_slice_s`` of :attr:`cpu_clock` is spent since ``cpu_start_s``
+        (default: now; the caller's period's team work so far counts when given), at
+        least one unit; or, when one is prepared, its apply and nothing else.  Returns the
+        Acks."""
         busy = [s for s in self.sessions.values() if s.job is not None]
         for session in busy:
             if session.job is not None and session.job.done:
                 session.integrate_calls += 1
                 return self._finish(slam, session, now_s)
         budget, clock = self.config.integration_slice_s or 0.0, self.cpu_clock
-        start = clock()
+        start = clock() if cpu_start_s is None else cpu_start_s
         for session in busy:
             session.integrate_calls += 1
             if not self._prepare(session, now_s, lambda: clock() - start < budget):
