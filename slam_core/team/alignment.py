@@ -129,26 +129,37 @@ def overlap_rows(pose: np.ndarray, pts_l: list[np.ndarray], own: np.ndarray,
 
 def overlap_rows_stepwise(pose: np.ndarray, pts_l: list[np.ndarray], own: np.ndarray,
                           normals: np.ndarray, own_slots: np.ndarray, gate_m: float,
-                          min_length_m: float, block_pairs: int = 1 << 16
+                          min_length_m: float, block_pairs: int = 1 << 15
                           ) -> Generator[None, None, list[OverlapRow]]:
     """:func:`overlap_rows` in units of about ``block_pairs`` (received point, own point)
-    pairs of the nearest-point search (a chain longer than that is split), the same rows."""
+    pairs of the nearest-point search (a chain longer than that is split), the same rows.
+    A chain is searched against our points within ``gate_m`` of its bounding box only."""
     x, y, th = (float(v) for v in pose)
     c, s = np.cos(th), np.sin(th)
     rot = np.array([[c, -s], [s, c]])
     rows = []
     pairs = 0
+    margin = gate_m * (1.0 + 1e-6)  # rounding of the box's edges cannot drop a point
     for index, v in enumerate(pts_l):
         if len(v) < 2:
             continue
-        if pairs and pairs + len(v) * len(own) > block_pairs:
-            yield
-            pairs = 0
-        pairs += len(v) * len(own)
         rv = v @ rot.T
         q = rv + (x, y)
-        dist, idx = yield from nearest_points_stepwise(own, q, block_pairs)
-        if len(q) > max(1, block_pairs // len(own)):  # it was split, and yielded after
+        # only our points within the gate of the chain's bounding box can be within the
+        # gate of one of its points: the nearest one is the same (and the lowest index)
+        lo, hi = q.min(axis=0) - margin, q.max(axis=0) + margin
+        box = np.flatnonzero((own[:, 0] >= lo[0]) & (own[:, 0] <= hi[0])
+                             & (own[:, 1] >= lo[1]) & (own[:, 1] <= hi[1]))
+        pairs += len(own) // 16  # the box test
+        if not len(box):
+            continue
+        if pairs and pairs + len(q) * len(box) > block_pairs:
+            yield
+            pairs = 0
+        pairs += len(q) * len(box)
+        dist, within = yield from nearest_points_stepwise(own[box], q, block_pairs)
+        idx = box[within]
+        if len(q) > max(1, block_pairs // len(box)):  # it was split, and yielded after
             pairs = 0
         near = dist < gate_m
         for slot in np.unique(own_slots[idx[near]]):
@@ -221,7 +232,7 @@ def align_maps_stepwise(transform: FrameTransform, chains_l: list[np.ndarray],
                         angle_floor_rad: float = 0.002, independent_spacing_m: float = 0.1,
                         max_mahalanobis: float = 16.27, row_gate_chi2: float = 9.0,
                         constrained_ratio: float = 1.0, max_iterations: int = 8,
-                        block_pairs: int = 1 << 16
+                        block_pairs: int = 1 << 15
                         ) -> Generator[None, None, tuple[FrameTransform, AlignmentReport]]:
     """:func:`align_maps` as resumable work: a generator yielding after each unit (16 of
     the own map's landmarks sampled or of the received chains densified, about

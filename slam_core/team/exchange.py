@@ -398,7 +398,7 @@ class DeltaIntegration:
             found: list[Overlap] = []
             if match_own:
                 pts = densify_chain(chain_j, 0.02)
-                dist, idx = yield from nearest_points_stepwise(own, pts)
+                dist, idx = yield from nearest_points_stepwise(own, pts, 1 << 15)
                 covered = dist <= cover_m
                 for slot in np.unique(own_slots[idx[covered]]):
                     mine = covered & (own_slots[idx] == slot)
