@@ -40,6 +40,7 @@ class LandmarkStore:
         self.next_id = 1
         #: m .. 2 as a column: the coefficients of p' from b_m .. b_2
         self._derivative_factors = np.arange(degree, 1, -1.0)[:, None]
+        self._box_fractions = np.linspace(0.0, 1.0, 5)[:, None]  # bounding_boxes' default
 
     def set(self, slot: int, axis: int, xi_ref: float, shape: np.ndarray,
             domain: tuple[float, float]) -> None:
@@ -127,12 +128,17 @@ class LandmarkStore:
     def bounding_boxes(self, c0: np.ndarray, samples: int = 5) -> np.ndarray:
         """Approximate (n, 4) boxes [x1_min, x2_min, x1_max, x2_max] from a few samples."""
         n = self.count
-        frac = np.linspace(0.0, 1.0, samples)[:, None]
+        frac = self._box_fractions if samples == 5 else np.linspace(0.0, 1.0, samples)[:, None]
         U = self.domain[:n, 0] + frac * (self.domain[:n, 1] - self.domain[:n, 0])  # (s, n)
         V = polyval(self.shape[:n].T, c0[:n], U - self.xi_ref[:n])
         axis = self.axis[:n].astype(bool)
         X1, X2 = np.where(axis, V, U), np.where(axis, U, V)
-        return np.stack([X1.min(0), X2.min(0), X1.max(0), X2.max(0)], 1)
+        box = np.empty((n, 4))
+        np.minimum.reduce(X1, axis=0, out=box[:, 0])
+        np.minimum.reduce(X2, axis=0, out=box[:, 1])
+        np.maximum.reduce(X1, axis=0, out=box[:, 2])
+        np.maximum.reduce(X2, axis=0, out=box[:, 3])
+        return box
 
     def curve_points(self, slot: int, c0: float, n: int) -> np.ndarray:
         return sample_curve(int(self.axis[slot]), float(self.xi_ref[slot]), self.shape[slot],

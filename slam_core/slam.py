@@ -114,6 +114,7 @@ class PolySlam:
         self._half = [h for h, _ in beams]
         self._cos_half = [math.cos(h) for h, _ in beams]
         self._cos_spec = [math.cos(b) for _, b in beams]
+        self._half_rad = np.array(self._half)
         self._beam_on = any(h > 0 for h in self._half)
         self._joint_gates = chi2_gates(cfg.n_sensors)
 
@@ -358,7 +359,7 @@ class PolySlam:
         off = np.abs((np.arctan2(d[..., 1], d[..., 0]) - phis[:, None] + math.pi)
                      % (2.0 * math.pi) - math.pi)
         width = np.arcsin(np.minimum(radius[None, :] / np.maximum(dist, 1e-9), 1.0))
-        half = np.array(self._half)[sensors]
+        half = self._half_rad[sensors]
         beam, slot = (((off <= half[:, None] + width) | (dist <= radius[None, :]))
                       & (dist - radius[None, :] <= cfg.max_range_m)).nonzero()
         consumed = np.zeros(k, bool)
