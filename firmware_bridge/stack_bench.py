@@ -244,7 +244,8 @@ def run_stack_bench(steps: int = 200, *, time_scale: float = 10.0, robot: str = 
         ``machine``, ``steps``, ``period_s``, ``time_scale``, ``pace``, ``robot``;
         ``daemon`` and ``daemon_team`` (``max_rss_mib``, ``max_rss_mb``,
         ``start_to_first_step_s``, ``cpu_to_first_step_s``, ``cpu_s``, ...);
-        ``cpu_per_step`` (``loop``, ``serial``, ``filter``, ``logging``, ``snapshot``:
+        ``cpu_per_step`` (``loop``, ``serial``, ``filter``, ``logging`` = ``steplog`` +
+        ``status``, ``snapshot``:
         ``median_ms``, ``p99_ms``, ``max_ms``, ``mean_ms``; CPU time per period);
         ``cpu_percent_at_T1``; ``latency`` (wall: ``serial_io``, ``predict``, ``update``,
         ``extraction``, ``loop_work``, ``wake_late``); ``overruns``, ``skipped_periods``,
@@ -263,7 +264,7 @@ def run_stack_bench(steps: int = 200, *, time_scale: float = 10.0, robot: str = 
     spec = w.robot(robot)
     period = w.period_s / time_scale
     timings: list[StepTiming] = []
-    phases = ("serial", "filter", "logging", "snapshot")
+    phases = ("serial", "filter", "steplog", "status", "snapshot")
     clock = _PhaseClock()
     result: dict[str, Any] = {
         "machine": {"machine": platform.machine(), "cpus": os.cpu_count(),
@@ -328,8 +329,8 @@ def run_stack_bench(steps: int = 200, *, time_scale: float = 10.0, robot: str = 
             clock.wrap(daemon.link, "sense", "serial")
             clock.wrap(daemon.link, "command", "serial")
             clock.wrap(daemon.slam, "step", "filter")
-            clock.wrap(daemon, "_record", "logging")
-            clock.wrap(daemon, "_write_status", "logging")
+            clock.wrap(daemon, "_record", "steplog")
+            clock.wrap(daemon, "_write_status", "status")
             clock.wrap(daemon, "_snapshot", "snapshot")
             cpu0, wall0 = time.process_time(), time.perf_counter()
             daemon.run()
@@ -342,6 +343,9 @@ def run_stack_bench(steps: int = 200, *, time_scale: float = 10.0, robot: str = 
                               lambda pts: transform_points(spec.start_pose, pts))
     cpu_per_step = {"loop": _percentiles_ms([t.cpu_s for t in timings])}
     cpu_per_step.update({p: _percentiles_ms(clock.samples.get(p, [0.0])) for p in phases})
+    cpu_per_step["logging"] = _percentiles_ms(  # step log + status.json, per period
+        [a + b for a, b in zip(clock.samples.get("steplog", [0.0]),
+                               clock.samples.get("status", [0.0]), strict=True)])
     result.update({
         "steps_in_process": n,
         "cpu_per_step": cpu_per_step,
@@ -387,6 +391,7 @@ def format_stack_bench(result: dict[str, Any]) -> str:
                  f"{'mean ms':>9}")
     names = {"loop": "whole loop (process)", "serial": "serial I/O (R,5G,N,D)",
              "filter": "filter step", "logging": "step log + status",
+             "steplog": "... step log records", "status": "... status.json",
              "snapshot": "snapshot (every 10)"}
     for key, label in names.items():
         c = result["cpu_per_step"][key]

@@ -17,7 +17,7 @@ scipy); relative error < 1 % for D >= 10.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 #: standard normal quantile of 0.975 (two-sided 95 % band)
 _Z_975 = 1.959963984540054
@@ -51,7 +51,7 @@ class ConsistencySummary:
     state: str
 
     def as_dict(self) -> dict:
-        d = asdict(self)
+        d = dict(vars(self))  # the fields are scalars: asdict's recursive copy (8 us) not needed
         for key in ("nis_per_dof", "band_low", "band_high"):
             if not math.isfinite(d[key]):
                 d[key] = None  # JSON-safe (status.json is written with allow_nan=False)

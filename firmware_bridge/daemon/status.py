@@ -48,9 +48,12 @@ class StatusError(PolyslamError):
     """No readable status file."""
 
 
+_ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
+"""What ``json.dumps(..., separators=(",", ":"), allow_nan=False)`` builds on every call."""
+
+
 def write_status(path: Path, status: dict[str, Any]) -> None:
-    write_atomic(path, (json.dumps(status, separators=(",", ":"), allow_nan=False)
-                        + "\n").encode(), durable=False)
+    write_atomic(path, (_ENCODER.encode(status) + "\n").encode(), durable=False)
 
 
 def read_status(path: str | Path) -> dict[str, Any]:

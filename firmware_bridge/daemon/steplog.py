@@ -55,9 +55,12 @@ class StepLogError(InputFileError):
     """A step log that cannot be read or replayed: file, line, problem."""
 
 
+_ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
+"""What ``json.dumps(..., separators=(",", ":"), allow_nan=False)`` builds on every call."""
+
+
 def encode_record(record: dict[str, Any]) -> bytes:
-    text = json.dumps(record, separators=(",", ":"), allow_nan=False)
-    data = text.encode()
+    data = _ENCODER.encode(record).encode()
     return b"%08x %s\n" % (zlib.crc32(data), data)
 
 
