@@ -5,6 +5,7 @@ command on every way out.  The subprocess tests over a real pty are test_daemon_
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
 import logging
 import math
@@ -369,3 +370,14 @@ def test_ranges_read_after_the_encoders_are_mapped_from_the_pose_of_their_time(
         result = replay_log(daemon.store.steplog_path)
         assert result.mismatches == [] and np.array_equal(result.slam.ekf.x, daemon.slam.ekf.x)
     assert np.mean(compensated) < np.mean(plain), (compensated, plain)
+
+
+def test_the_loop_runs_with_what_start_up_made_frozen_out_of_the_collector(tmp_path):
+    # a full collection scanning every object of the process took 20-30 ms CPU in one period
+    cfg = make_config(tmp_path, loop={"max_steps": 3})
+    frozen = []
+    daemon = make_daemon(cfg, open_port(), on_step=lambda _: frozen.append(gc.get_freeze_count()))
+    before = gc.get_freeze_count()
+    daemon.run()
+    assert len(frozen) == 3 and min(frozen) > before
+    assert gc.get_freeze_count() == before  # given back at the end (tests run many daemons)

@@ -31,6 +31,7 @@ exception inside a filter step), the ``end`` record, the final status.
 from __future__ import annotations
 
 import bisect
+import gc
 import logging
 import math
 import os
@@ -230,9 +231,14 @@ class Daemon:
                 self._emergency_stop()
             self._close_files()
             raise
+        # what start-up made (modules, configuration, the map) lives as long as the loop:
+        # out of the collector's full passes, which scanned it all in one period (20-30 ms
+        # CPU with a teammate's integration under way)
+        gc.freeze()
         try:
             self._loop()
         finally:
+            gc.unfreeze()
             self._shutdown()
         return self.stop_reason or "stopped"
 
