@@ -24,7 +24,7 @@ from firmware_bridge.teamlink.rendezvous import (
     RendezvousConfig,
     slam_digest,
 )
-from slam_core.team import wire
+from slam_core.team import exchange, wire
 from slam_core.team.exchange import DeltaIntegration, PeerLedger, map_delta_entries
 from slam_core.team.transform import frame_transform
 
@@ -268,3 +268,28 @@ def test_what_a_service_call_spends_receiving_counts_against_its_slice(closing):
     # a quiet call spends its slice (2-3 units at 1 ms a reading); a call whose receiving
     # took the slice still advances by one unit, no more
     assert units[0] >= 2 and units[2] >= 2 and units[1] == 1, units
+
+
+def test_overlaps_beyond_the_cap_are_not_fused_the_most_certain_are():
+    uncapped, whole_job, _ = _prepared()
+    whole = whole_job.apply(uncapped)
+    live, job, _ = _prepared()
+    eligible = whole.merged + whole.gated + whole.already_held
+    assert eligible >= 4 and whole.capped == 0
+    job.max_overlaps = 2
+    fused = []
+    real_fuse = exchange.fuse
+
+    def spy(slam, prior, rest_cov, t_a, overlaps, new, limit):
+        fused.extend(overlaps)
+        return real_fuse(slam, prior, rest_cov, t_a, overlaps, new, limit)
+
+    exchange.fuse = spy
+    try:
+        report = job.apply(live)
+    finally:
+        exchange.fuse = real_fuse
+    assert report.capped == eligible - 2 and len(fused) == 2
+    assert report.merged + report.gated == 2
+    prepared = sorted(c.overlap.var for c in job._covered)
+    assert sorted(ov.var for ov in fused) == prepared[:2]

@@ -131,6 +131,8 @@ class IntegrationReport:
     stale: int = 0
     """Overlaps with a landmark that was removed between the preparation and the apply
     (:class:`DeltaIntegration`)."""
+    capped: int = 0
+    """Overlaps beyond ``max_overlaps`` (the least certain ones), not fused."""
     transform_pose: np.ndarray | None = None
     """(3,) posterior mean of the rendezvous transform after the fused overlaps."""
     transform_cov: np.ndarray | None = None
@@ -329,7 +331,10 @@ class DeltaIntegration:
     counted as ``stale``); the overlap's offset follows the landmark's c0 since (exact
     while its curve is unchanged), and is measured again where the curve changed.
     Curves prepared as new are inserted as prepared (boundary the filter mapped meanwhile
-    is not re-checked).  Pure computation.
+    is not re-checked).  At most ``max_overlaps`` overlaps are fused (the apply's batch
+    update costs O(n^2 k + k^3) for k of them; a delta built to overlap our map everywhere
+    made 724, 29 ms); the least certain beyond are counted in ``capped``.  Pure
+    computation.
     """
 
     def __init__(self, view: PolySlam, delta: MapDelta, transform: FrameTransform,
@@ -338,7 +343,7 @@ class DeltaIntegration:
                  overlap_min_m: float = 0.1, new_max_std_m: float = math.inf,
                  receiver_id: str | None = None, angle_rows: bool = False,
                  new_below_own: str | None = None,
-                 new_verified_m: float | None = None) -> None:
+                 new_verified_m: float | None = None, max_overlaps: int = 128) -> None:
         if new_below_own not in (None, "median", "pose"):
             raise ValueError(f"new_below_own must be None, 'median' or 'pose', "
                              f"got {new_below_own!r}")
@@ -350,6 +355,7 @@ class DeltaIntegration:
         self.max_sag_m, self.align, self.trim_covered = max_sag_m, align, trim_covered
         self.cover_m, self.overlap_min_m = cover_m, overlap_min_m
         self.new_max_std_m, self.receiver_id = new_max_std_m, receiver_id
+        self.max_overlaps = max_overlaps
         # Sigma of T_l0,j0 without j's own pose, which enters as correlation via jac_pose_j
         self.rest_cov = (transform.jac_pose_l @ cov_l @ transform.jac_pose_l.T
                          + transform.jac_detection @ detection_cov @ transform.jac_detection.T)
@@ -441,11 +447,20 @@ class DeltaIntegration:
         report, lm = self.report, slam.landmarks
         held = _held_pairs(slam, self.receiver_id)
         slots = {int(lid): slot for slot, lid in enumerate(lm.ids[:lm.count])}
-        overlaps: list[Overlap] = []
-        for c in self._covered:
+        # the most certain first, up to max_overlaps: the apply is one batch update,
+        # O(n^2 k + k^3) in k overlaps (genuine deltas of the team runs: at most 4)
+        picked: list[tuple[int, Overlap]] = []
+        for index in sorted(range(len(self._covered)), key=lambda i: self._covered[i].overlap.var):
+            c = self._covered[index]
             slot = slots.get(c.landmark_id)
             if slot is None:
                 report.stale += 1
+                continue
+            if held[slot] & c.pairs:  # information already held is not fused again
+                report.already_held += 1
+                continue
+            if len(picked) >= self.max_overlaps:
+                report.capped += 1
                 continue
             if _same_curve(c.curve, _curve_of(slam, slot)):
                 # offset = mean(received v - curve(u) - c0): follows c0 exactly
@@ -457,10 +472,8 @@ class DeltaIntegration:
                                     self.heading_var)
                 if ov is None:
                     continue
-            if held[slot] & c.pairs:  # information already held is not fused again
-                report.already_held += 1
-            else:
-                overlaps.append(replace(ov, tag=c.pairs))
+            picked.append((index, replace(ov, tag=c.pairs)))
+        overlaps = [ov for _, ov in sorted(picked, key=lambda p: p[0])]  # prepared order
         new = self._new
         report.fitted = len(overlaps) + len(new)
         t_a = np.array(self.linearised.pose, float)
