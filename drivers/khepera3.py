@@ -84,12 +84,14 @@ __all__ = [
 log = logging.getLogger(__name__)
 T = TypeVar("T")
 
-_WIRE_MARGIN = 1.2
-_WAKE_SLACK_S = 3e-4
+_WIRE_MARGIN = 1.1
+_WAKE_SLACK_S = 2e-4
 """A wait for bytes on the wire sleeps their time x ``_WIRE_MARGIN`` + ``_WAKE_SLACK_S``:
 waking a little late costs latency only, waking before the line is complete costs a
-second wake-up (measured on the paced emulator: 1.8 wake-ups per command with no margin,
-1.2-1.4 with this one; each wake-up runs the driver on a cold cache)."""
+second wake-up, and each wake-up runs the driver on a cold cache.  Measured on the paced
+emulator (R, G1..G5, N, D; load 4): 14.2 voluntary context switches per cycle with no
+margin, 9.0 with this one (8 is one per command), 8.9 with x 1.2 + 0.3 ms at 3.6 ms more
+wall time per cycle."""
 
 #: pyserial URL schemes served by polyslam's own handler packages, imported on first use.
 URL_HANDLERS = {"k3emu": "mock_hw.urlhandler"}
