@@ -54,7 +54,7 @@ from slam_core import metrics
 from slam_core.config import SlamConfig, config_from_mapping, read_slam_table
 from slam_core.errors import InputFileError
 from slam_core.geometry import compose, drive, inverse, transform_points, wrap_angle
-from slam_core.scan_align import AlignSettings, PointTarget, align, fuse_increment
+from slam_core.laser_odometry import LaserOdometry, LaserOdometrySettings
 from slam_core.slam import PolySlam
 from slam_core.team import wire
 from slam_core.team.exchange import PeerLedger, integrate_map_delta, map_delta_entries, mark_sent
@@ -68,15 +68,6 @@ KHEPERA_BEAMS_DEG = (-90.0, -45.0, 0.0, 45.0, 90.0)
 REPLAY_ESTIMATOR = {"association": "mahalanobis", "update_iterations": 3,
                     "slope_uncertainty_scale": 3.0, "loop_closure_gate_chi2": 9.0,
                     "scan_alignment": "map"}
-#: Scan-to-scan alignment of the laser odometry (``ReplaySettings.scan_odometry``): a wide
-#: first window (a 1 m step with the odometry's heading error), bounded iterations.
-SCAN_TO_SCAN = AlignSettings(window_start_m=1.0, window_end_m=0.1, max_iterations=12)
-#: χ² (3 dof, 99.9 %) beyond which the alignment contradicts the wheels and is not used.
-SCAN_TO_SCAN_GATE_CHI2 = 16.27
-#: Added to the alignment's covariance: (JᵀWJ)⁻¹ of ~200 point-to-line pairs claims 2 mm /
-#: 0.06°, while its increments differ from the corrected poses' by 2.4 cm / 0.3° (median,
-#: CSAIL; the corrected poses carry errors of their own).
-SCAN_TO_SCAN_FLOOR_COV = np.diag([0.025**2, 0.025**2, math.radians(0.3) ** 2])
 #: Laser range noise (m) the filter assumes before any extra noise (SICK LMS, ~1 cm, plus
 #: the residual error of the corrected poses).
 LASER_NOISE_STD_M = 0.02
@@ -161,9 +152,12 @@ class ReplaySettings:
     max_landmarks: int = 512
     """L_max: buildings need far more slots than the Khepera arena's 128."""
     scan_odometry: bool = False
-    """Fuse the wheel odometry with a scan-to-scan alignment of the *other* beams of the
-    laser (every beam the filter is not given, previous scan against current): laser
-    odometry, independent of the filter's own ranges.  A Khepera has no such scan."""
+    """Fuse the wheel odometry with an alignment of the *other* beams of the laser (every
+    beam the filter is not given) against a local map of the last scans' other beams
+    (slam_core.laser_odometry): laser odometry, independent of the filter's own ranges.
+    A Khepera has no such scan."""
+    laser_odometry: LaserOdometrySettings = field(default_factory=LaserOdometrySettings)
+    """The laser odometry of ``scan_odometry`` (``local_map_scans = 1``: scan to scan)."""
 
     def __post_init__(self) -> None:
         if not self.beams_deg:
@@ -281,13 +275,18 @@ class ReplayRun(RobotRun):
     dead_reckoning_poses: np.ndarray | None = None
     """(K, 3) the same odometry integrated alone, robot frame."""
     scan_odometry_scans: int = 0
-    """Scans whose prediction used the scan-to-scan alignment (``scan_odometry``)."""
+    """Scans whose prediction used the laser odometry's alignment (``scan_odometry``)."""
+    laser_odometry_poses: np.ndarray | None = None
+    """(K, 3) ``scan_odometry``: the laser odometry's own chain (wheels fused with the
+    alignments, no filter update), robot frame; None without."""
 
     def summary(self) -> dict:
         dr = (None if self.dead_reckoning_poses is None else
               metrics.ate_rmse(self.true_poses, self.dead_reckoning_poses))
+        lo = (None if self.laser_odometry_poses is None else
+              metrics.ate_rmse(self.true_poses, self.laser_odometry_poses))
         return {**super().summary(), "scans": len(self.step_s),
-                "dead_reckoning_ate_rmse_m": dr,
+                "dead_reckoning_ate_rmse_m": dr, "laser_odometry_ate_rmse_m": lo,
                 "scan_odometry_scans": self.scan_odometry_scans}
 
 
@@ -311,6 +310,7 @@ class ReplayAgent:
         self.true_poses = np.array([compose(self._start_inv, s.pose) for s in scans])
         self.est_poses = np.zeros((n, 3))
         self.dead_reckoning_poses = np.zeros((n, 3))
+        self.laser_odometry_poses = np.zeros((n, 3))
         self.pose_covs = np.zeros((n, 3, 3))
         self.step_s = np.zeros(n)
         self.landmarks = np.zeros(n, np.int64)
@@ -319,6 +319,8 @@ class ReplayAgent:
         self.diverged = 0
         self.updates = 0
         self.scan_odometry_used = 0
+        self.laser_odometry = LaserOdometry(
+            LASER_NOISE_STD_M**2 + settings.range_noise_std_m**2, settings.laser_odometry)
 
     @property
     def done(self) -> bool:
@@ -353,6 +355,8 @@ class ReplayAgent:
             slam.predict_increment(*self._scan_odometry(wheels))
             wheels_in_filter = np.zeros((1, 2))
         else:
+            if self.settings.scan_odometry:
+                self.laser_odometry.start(self._other_beam_points(self.scans[k]))
             wheels_in_filter = wheels
         for i, (dl, dr) in enumerate(wheels_in_filter):
             last = i == len(wheels_in_filter) - 1
@@ -364,23 +368,20 @@ class ReplayAgent:
         for dl, dr_m in wheels:
             dr = drive(dr, float(dl), float(dr_m), slam.config.wheelbase_m)
         self.dead_reckoning_poses[k] = dr
+        self.laser_odometry_poses[k] = self.laser_odometry.pose
         self.ranges[k] = z
         self.k += 1
         self.record()
 
     def _scan_odometry(self, wheels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The wheel odometry of scan k fused with the scan-to-scan alignment of the beams
-        the filter does not get (slam_core.scan_align): increment and covariance."""
+        """The wheel odometry of scan k fused with the alignment of the beams the filter
+        does not get against the local map (slam_core.laser_odometry): increment and
+        covariance."""
         odo, cov = self.slam.odometry_increment(wheels)
-        prev, cur = self.scans[self.k - 1], self.scans[self.k]
-        reference = PointTarget(self._other_beam_points(prev))
-        noise_var = LASER_NOISE_STD_M**2 + self.settings.range_noise_std_m**2
-        result = align(self._other_beam_points(cur), noise_var, odo, reference,
-                       SCAN_TO_SCAN)
-        fused, fused_cov, accepted = fuse_increment(odo, cov, result, SCAN_TO_SCAN_GATE_CHI2,
-                                                    SCAN_TO_SCAN_FLOOR_COV)
-        self.scan_odometry_used += accepted
-        return fused, fused_cov
+        result = self.laser_odometry.step(odo, cov,
+                                          self._other_beam_points(self.scans[self.k]))
+        self.scan_odometry_used += result.accepted
+        return result.increment, result.cov
 
     def _other_beam_points(self, scan: LaserScan) -> np.ndarray:
         """Laser-frame points of the returns of every beam except the filter's, in beam
@@ -407,6 +408,8 @@ class ReplayAgent:
                        map=self.slam.export_map(), diverged_steps=self.diverged,
                        map_full_events=self.slam.map_full_events, updates=self.updates,
                        dead_reckoning_poses=self.dead_reckoning_poses[:k],
+                       laser_odometry_poses=(self.laser_odometry_poses[:k]
+                                             if self.settings.scan_odometry else None),
                        scan_odometry_scans=self.scan_odometry_used)
         run.score(reference.distance_to_boundary)
         return run
@@ -631,14 +634,16 @@ def summarize(results: list[ReplayResult], alone: list[ReplayResult] | None = No
         row: dict = {key: _mean([p[key] for p in per])
                      for key in ("nees_mean", "map_error_m", "ate_rmse_m", "landmarks",
                                  "map_full_events", "diverged_steps", "updates",
-                                 "dead_reckoning_ate_rmse_m", "scan_odometry_scans")}
+                                 "dead_reckoning_ate_rmse_m", "laser_odometry_ate_rmse_m",
+                                 "scan_odometry_scans")}
         row["step_ms_median"] = float(np.median(steps) * 1e3)
         row["step_ms_p99"] = float(np.percentile(steps, 99) * 1e3)
         row["scans"] = per[0]["scans"]
         row["true_start_pose"] = per[0]["true_start_pose"]
         row["per_seed"] = [{k: (p[k] if p[k] is None or math.isfinite(p[k]) else None)
                             for k in ("nees_mean", "map_error_m", "ate_rmse_m", "landmarks",
-                                      "map_full_events", "dead_reckoning_ate_rmse_m")}
+                                      "map_full_events", "dead_reckoning_ate_rmse_m",
+                                      "laser_odometry_ate_rmse_m")}
                            for p in per]
         if first.settings.robots > 1:
             row["rendezvous"] = _mean([sum(rid in rv.robots for rv in r.rendezvous)
@@ -682,14 +687,19 @@ def format_table(summary: dict) -> str:
     lines = [f"{summary['dataset']}: {n} run(s) from seed {summary['seed']}, "
              f"{len(summary['beams_deg'])} beams, max range {s['max_range_m']:g} m, "
              f"wheel slip {odo['wheel_slip_std']:g}, wheelbase {odo['wheelbase_m']:g} m"
-             + (", odometry fused with scan-to-scan alignment of the other beams (used on "
+             + (", odometry fused with the alignment of the other beams against a local map "
+                f"of {s['laser_odometry']['local_map_scans']} scan(s) (used on "
                 f"{_scan_odometry_share(summary)})" if s.get("scan_odometry") else ""),
-             f"{'robot':6} {'scans':>5} {'ATE [m]':>8} {'DR ATE':>7} {'nu [m]':>7} "
-             f"{'mu (NEES)':>10} {'CPU ms med/p99':>16} {'landmarks':>9} {'map full':>8}"]
+             f"{'robot':6} {'scans':>5} {'ATE [m]':>8} {'DR ATE':>7} "
+             + (f"{'LO ATE':>7} " if s.get("scan_odometry") else "")
+             + f"{'nu [m]':>7} {'mu (NEES)':>10} {'CPU ms med/p99':>16} {'landmarks':>9} "
+             f"{'map full':>8}"]
     for rid, r in summary["robots"].items():
         lines.append(f"{rid:6} {r['scans']:5d} {_fmt(r['ate_rmse_m'], 8, 3)} "
                      f"{_fmt(r['dead_reckoning_ate_rmse_m'], 7, 3)} "
-                     f"{_fmt(r['map_error_m'], 7, 3)} {_fmt(r['nees_mean'], 10, 1)} "
+                     + (f"{_fmt(r['laser_odometry_ate_rmse_m'], 7, 3)} "
+                        if s.get("scan_odometry") else "")
+                     + f"{_fmt(r['map_error_m'], 7, 3)} {_fmt(r['nees_mean'], 10, 1)} "
                      f"{r['step_ms_median']:7.2f}/{r['step_ms_p99']:<8.2f} "
                      f"{r['landmarks']:9.1f} {format_count(r['map_full_events']):>8}")
     merged = summary.get("merged")
@@ -709,9 +719,12 @@ def format_table(summary: dict) -> str:
                          f"{_fmt(solo['map_error_m'], 8, 3)}")
     lines.append("ATE and nu against the corrected poses and the cloud of all scans "
                  "(frame of each robot's first pose); DR ATE: dead reckoning, the same "
-                 "odometry with no range; mu: time-averaged pose NEES, 3 dof (ideal 3); "
+                 "odometry with no range; "
+                 + ("LO ATE: the laser odometry alone (no filter update); "
+                    if s.get("scan_odometry") else "")
+                 + "mu: time-averaged pose NEES, 3 dof (ideal 3); "
                  "CPU ms: process time of one scan (3 filter steps; with "
-                 "--scan-odometry the scan-to-scan alignment and 1 step).")
+                 "--scan-odometry the laser odometry's alignment and 1 step).")
     return "\n".join(lines)
 
 
@@ -774,6 +787,9 @@ def settings_from_args(args: argparse.Namespace) -> ReplaySettings:
     base = ReplaySettings()
     chosen = {"max_range_m": args.max_range, "range_noise_std_m": args.range_noise,
               "steps": args.steps, "scan_odometry": getattr(args, "scan_odometry", None)}
+    scans = getattr(args, "scan_odometry_scans", None)
+    if scans is not None:
+        chosen["laser_odometry"] = replace(base.laser_odometry, local_map_scans=scans)
     return replace(
         base, beams_deg=beam_directions(args.beams, args.angles, args.fov_deg),
         odometry=odometry, seed=args.seed, robots=args.robots,

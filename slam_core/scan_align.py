@@ -169,6 +169,35 @@ def align(points_body: np.ndarray, var_m2: np.ndarray | float, start_pose: np.nd
                        iterations=it, status=status)
 
 
+def search_heading(points_body: np.ndarray, start_pose: np.ndarray, target: Target,
+                   span_rad: float, step_rad: float, window_m: float) -> np.ndarray:
+    """Start pose for :func:`align` when the heading may be far off: the heading in
+    ``start_pose[2] ± span_rad`` (steps of ``step_rad``, position kept) under which most of
+    the points lie on the target, scored by ``Σ (1 − (r / window_m)²)`` over the pairs
+    within ``window_m``; ties go to the candidate nearest the start.
+
+    Gauss–Newton from a heading 10° off pairs the far points with the wrong walls and
+    settles in a local minimum (measured on CSAIL, 2 % wheel slip: 12 iterates from −9.9°
+    end at −1.7° scan to scan, at −12.0° against a local map of 5 scans; −0.2° after the
+    search); a coarse search over the heading first puts the start inside the basin.
+    """
+    if not (span_rad >= 0 and step_rad > 0 and window_m > 0):
+        raise ValueError(f"need span_rad >= 0, step_rad > 0, window_m > 0, got "
+                         f"{span_rad}, {step_rad}, {window_m}")
+    start = np.asarray(start_pose, float)
+    n = int(span_rad // step_rad)
+    offsets = step_rad * np.concatenate([[0.0], np.repeat(np.arange(1, n + 1), 2)
+                                         * np.tile([1.0, -1.0], n)])
+    best, best_score = start, -1.0
+    for offset in offsets:
+        pose = np.array([start[0], start[1], start[2] + offset])
+        r, _, valid = target.correspond(to_world(pose, points_body), window_m)
+        score = float(np.sum(1.0 - np.square(r[valid] / window_m)))
+        if score > best_score + 1e-9:
+            best, best_score = pose, score
+    return best
+
+
 def _pairs(points_body: np.ndarray, pose: np.ndarray, target: Target, window_m: float) -> int:
     _, _, valid = target.correspond(to_world(pose, points_body), window_m)
     return int(np.count_nonzero(valid))
@@ -364,18 +393,45 @@ class PointTarget:
         good = np.isfinite(n[:, 0])
         self.line_points = pts[good]
         self.normals = n[good]
+        self._tree = None
+
+    @classmethod
+    def from_lines(cls, line_points: np.ndarray, normals: np.ndarray) -> PointTarget:
+        """A target of given line points (m, 2) and their unit normals (m, 2)."""
+        target = cls(np.zeros((0, 2)))
+        target.line_points = np.asarray(line_points, float).reshape(-1, 2)
+        target.normals = np.asarray(normals, float).reshape(-1, 2)
+        return target
+
+    @classmethod
+    def union(cls, targets: list[PointTarget]) -> PointTarget:
+        """One target of the lines of several (each scan's lines were found in its own
+        beam order, so no line joins two scans)."""
+        if not targets:
+            return cls(np.zeros((0, 2)))
+        return cls.from_lines(np.concatenate([t.line_points for t in targets]),
+                              np.concatenate([t.normals for t in targets]))
+
+    def transformed(self, pose: np.ndarray) -> PointTarget:
+        """The same lines seen from a frame in which this target's frame is at ``pose``."""
+        c, s = math.cos(pose[2]), math.sin(pose[2])
+        rot = np.array([[c, s], [-s, c]])
+        return PointTarget.from_lines(self.line_points @ rot + pose[:2], self.normals @ rot)
 
     def __len__(self) -> int:
         return len(self.line_points)
 
     def correspond(self, points: np.ndarray, window_m: float
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        from slam_core.geometry import nearest_points
-
         k = len(points)
         if not len(self.line_points):
             return np.zeros(k), np.zeros((k, 2)), np.zeros(k, bool)
-        dist, idx = nearest_points(self.line_points, points)
+        if self._tree is None:
+            # deferred: the daemon aligns against curves only and never loads scipy
+            from scipy.spatial import cKDTree
+
+            self._tree = cKDTree(self.line_points)
+        dist, idx = self._tree.query(points)
         n = self.normals[idx]
         r = np.sum(n * (points - self.line_points[idx]), axis=1)
         # the foot of the perpendicular must lie near the reference point (within the
@@ -385,4 +441,5 @@ class PointTarget:
 
 
 __all__ = ["AlignResult", "AlignSettings", "CurveTarget", "PointTarget", "PriorCheck",
-           "Target", "align", "body_points", "check_prior", "fuse_increment", "to_world"]
+           "Target", "align", "body_points", "check_prior", "fuse_increment", "search_heading",
+           "to_world"]

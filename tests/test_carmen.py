@@ -283,7 +283,7 @@ def test_replay_accuracy_on_the_excerpt(csail, csail_reference):
 
 def test_scan_odometry_halves_the_dead_reckoning_error_on_the_excerpt(csail, csail_reference):
     """Wheel slip 2 %, the five Khepera beams (too few to map the corridor): fusing the
-    odometry with the scan-to-scan alignment of the other laser beams, 5 seeds, at least
+    odometry with the alignment of the other laser beams (local map), 5 seeds, at least
     halves the dead-reckoning ATE and is used on nearly every scan."""
     ate, dead, used = [], [], []
     for seed in range(5):
@@ -297,8 +297,8 @@ def test_scan_odometry_halves_the_dead_reckoning_error_on_the_excerpt(csail, csa
     assert np.mean(ate) < 0.5 * np.mean(dead)
     assert min(used) > 0.9
     share = round(100 * used[-1])
-    assert f"scan-to-scan alignment of the other beams (used on {share} % of the scans)" in \
-        cr.format_table(cr.summarize([result]))
+    assert (f"against a local map of 5 scan(s) (used on {share} % of the scans)"
+            in cr.format_table(cr.summarize([result])))
 
 
 def test_replay_with_perfect_odometry_is_accurate():

@@ -131,9 +131,11 @@ def add_carmen_arguments(parser: argparse.ArgumentParser) -> None:
       help="robots detect each other within this range with a clear line of sight "
            "(judged from the scan cloud; default 3 m)")
     p("--scan-odometry", action="store_true", default=None,
-      help="fuse the odometry with a scan-to-scan alignment of the laser beams the filter "
-           "is NOT given (laser odometry, independent of the filter's ranges; a Khepera "
-           "has no such scan)")
+      help="fuse the odometry with an alignment of the laser beams the filter is NOT given "
+           "against a local map of the last scans' (laser odometry, independent of the "
+           "filter's ranges; a Khepera has no such scan)")
+    p("--scan-odometry-scans", type=positive_int, default=None, metavar="N",
+      help="scans in the laser odometry's local map (default 5; 1 = scan to scan)")
     p("--config", type=Path, metavar="FILE",
       help="TOML file whose [slam] table overrides the replay's filter configuration")
     p("--out", type=output_dir, metavar="DIR",
