@@ -315,6 +315,9 @@ def run_stack_bench(steps: int = 200, *, time_scale: float = 10.0, robot: str = 
                     "team": "bench", "key_file": str(key),
                     "listen": [f"tcp/127.0.0.1:{port}"], "multicast_scouting": False})
                 result["daemon_team"] = _daemon_process(team_doc, tmp_path, env, team_steps)
+        # a robot of its own, at the world's start pose: the map error is measured in the
+        # frame of that pose (the robot above has driven two runs' worth of the schedule)
+        with MockSerialProcess(args, link=link, env=env) as emulator:
             if progress:
                 progress(f"daemon loop in this process, {steps} steps")
             cfg = config_from_document(document("in-process", loop={
