@@ -129,6 +129,10 @@ class SlamConfig:
     of a robot whose landmarks rarely explain later readings; docs/algorithm-choices.md)."""
     provisional_max_age_steps: int = 0
     """remove a landmark still provisional this many steps after its creation; 0 keeps it."""
+    verify_received: bool = False
+    """a teammate's landmark that our own readings have not yet supported is checked against
+    our free space like a provisional one, and removed with more contradictions than
+    support (docs/algorithm-choices.md)."""
     exchange_confirmed_only: bool = True
     """a rendezvous sends only confirmed landmarks."""
     nis_window_steps: int = 100
@@ -233,7 +237,8 @@ def validate(cfg: SlamConfig, source: str = "") -> None:
         val = getattr(cfg, name)
         _check(val in allowed, name, f"expected one of {', '.join(allowed)}, got {val!r}",
                source)
-    for name in ("remove_contradicted", "exchange_confirmed_only", "corner_ends"):
+    for name in ("remove_contradicted", "verify_received", "exchange_confirmed_only",
+                 "corner_ends"):
         _check(isinstance(getattr(cfg, name), bool), name,
                f"expected true or false, got {getattr(cfg, name)!r}", source)
     _check(1 <= cfg.degree <= 5, "degree", f"must be 1..5, got {cfg.degree}", source)

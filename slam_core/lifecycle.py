@@ -13,7 +13,10 @@ exchanged with the team.
   have stopped it; each such step counts once against it;
 * removal: a provisional landmark with more contradictions than support
   (``remove_contradicted``), or still provisional ``provisional_max_age_steps`` after its
-  creation (0 keeps it), is removed from the state.
+  creation (0 keeps it), is removed from the state;
+* a teammate's landmark arrives confirmed (its sensors confirmed it), but until our own
+  readings support it the same free-space test may be applied to it (``verify_received``):
+  the caller passes such slots as ``doubted``.
 
 Pure bookkeeping on :class:`~slam_core.landmarks.LandmarkStore` arrays; the filter calls
 these and removes the slots.
@@ -44,11 +47,16 @@ def record_support(store: LandmarkStore, slots: np.ndarray, step: int,
 
 def record_free_space(store: LandmarkStore, c0: np.ndarray, origins: np.ndarray,
                       phis: np.ndarray, ranges_m: np.ndarray, margin_m: float,
-                      step: int) -> None:
-    """Count against each provisional landmark that a ray of this step crossed more than
-    ``margin_m`` before its reading ended (once per landmark and step)."""
+                      step: int, *, provisional_too: bool = True,
+                      doubted: np.ndarray | None = None) -> None:
+    """Count against each landmark under test that a ray of this step crossed more than
+    ``margin_m`` before its reading ended (once per landmark and step).  Under test: the
+    provisional ones (with ``provisional_too``) and the slots marked in ``doubted`` (n,)."""
     n = store.count
-    provisional = (~store.confirmed[:n]).nonzero()[0]
+    tested = ~store.confirmed[:n] if provisional_too else np.zeros(n, bool)
+    if doubted is not None:
+        tested |= doubted
+    provisional = tested.nonzero()[0]
     if not len(provisional):
         return
     ends = origins + np.maximum(ranges_m - margin_m, 0.0)[:, None] * np.stack(
@@ -78,14 +86,17 @@ def record_free_space(store: LandmarkStore, c0: np.ndarray, origins: np.ndarray,
 
 
 def slots_to_remove(store: LandmarkStore, step: int, max_age_steps: int,
-                    remove_contradicted: bool) -> list[int]:
-    """Provisional landmarks to drop now, in descending slot order (safe to remove one
-    after the other with swap-with-last removal)."""
+                    remove_contradicted: bool, doubted: np.ndarray | None = None) -> list[int]:
+    """Provisional (and ``doubted``) landmarks to drop now, in descending slot order (safe
+    to remove one after the other with swap-with-last removal)."""
     n = store.count
     provisional = ~store.confirmed[:n]
     drop = np.zeros(n, bool)
+    contradicted = store.contradictions[:n] > store.support[:n]
     if remove_contradicted:
-        drop |= provisional & (store.contradictions[:n] > store.support[:n])
+        drop |= provisional & contradicted
+    if doubted is not None:
+        drop |= doubted[:n] & contradicted
     if max_age_steps > 0:
         drop |= provisional & (step - store.created_step[:n] > max_age_steps)
     return sorted(drop.nonzero()[0].tolist(), reverse=True)

@@ -189,9 +189,12 @@ class PolySlam:
             if len(extend):  # within rho just past an end: explained, it extends the wall
                 lifecycle.record_support(lm, best[extend], self.step_count,
                                          cfg.confirm_min_support)
-        if cfg.remove_contradicted and n:
+        doubted = self._doubted_received() if cfg.verify_received else None
+        if (cfg.remove_contradicted or doubted is not None) and n:
             lifecycle.record_free_space(lm, ekf.x[3:], origins, phis, z,
-                                        cfg.free_space_margin_m, self.step_count)
+                                        cfg.free_space_margin_m, self.step_count,
+                                        provisional_too=cfg.remove_contradicted,
+                                        doubted=doubted)
         if self.step_count % SYMMETRIZE_EVERY == 0:
             ekf.symmetrize()
         t2 = time.perf_counter()
@@ -219,8 +222,10 @@ class PolySlam:
                 if slot is not None:
                     self._merge_existing(slot, rep)
             self._pending_merges.clear()
+        if doubted is not None:  # extraction may have moved slots: by id again
+            doubted = self._doubted_received()
         for slot in lifecycle.slots_to_remove(lm, self.step_count, cfg.provisional_max_age_steps,
-                                              cfg.remove_contradicted):
+                                              cfg.remove_contradicted, doubted):
             lid = int(lm.ids[slot])
             self.provenance.pop(lid, None)
             self.received_ids.discard(lid)
@@ -557,6 +562,18 @@ class PolySlam:
         return np.array(y), np.array(H_pose), np.array(H_c0), np.array(ok)
 
     # ------------------------------------------------------------------ extraction
+    def _doubted_received(self) -> np.ndarray | None:
+        """(n,) True for a teammate's landmark our own readings have not supported yet;
+        None when there is none."""
+        lm = self.landmarks
+        n = lm.count
+        if not self.received_ids or not n:
+            return None
+        received = self.received_ids
+        doubted = np.fromiter((int(i) in received for i in lm.ids[:n]), bool, n)
+        doubted &= lm.support[:n] == 0
+        return doubted if doubted.any() else None
+
     def _slot_of(self, landmark_id: int, guess: int = -1) -> int | None:
         """The slot of a landmark id (None when it is gone); ``guess``: a likely slot."""
         if 0 <= guess < self.landmarks.count and self.landmarks.ids[guess] == landmark_id:

@@ -125,6 +125,7 @@ def test_lifecycle_survives_a_snapshot_and_old_snapshots_load_as_confirmed():
 
 @pytest.mark.parametrize("table, message", [
     ({"remove_contradicted": 1}, "expected true or false"),
+    ({"verify_received": "yes"}, "verify_received: expected true or false"),
     ({"provisional_max_age_steps": -1}, "provisional_max_age_steps"),
     ({"confirm_min_support": 0}, "confirm_min_support"),
     ({"free_space_margin_m": 0.0}, "free_space_margin_m"),
@@ -139,3 +140,43 @@ def test_lifecycle_options_parse():
     cfg = config_from_mapping({"exchange_confirmed_only": False, "provisional_max_age_steps": 60},
                               "robot.toml")
     assert cfg.exchange_confirmed_only is False and cfg.provisional_max_age_steps == 60
+
+
+def received_wall(slam: PolySlam, x_m: float) -> int:
+    """A wall x1 = x_m as a teammate's landmark arrives: confirmed, in ``received_ids``."""
+    q = provisional_wall(slam, x_m)
+    slam.landmarks.confirmed[q] = True
+    slam.received_ids.add(int(slam.landmarks.ids[q]))
+    return q
+
+
+def test_a_received_wall_our_free_space_contradicts_leaves_unless_we_saw_it_too():
+    z = np.full(SlamConfig().n_sensors, np.nan)
+    z[2] = 2.0  # the front sensor looks along x1, through a wall at 1 m
+    on = replace(SlamConfig(), verify_received=True)
+    slam = PolySlam(on)
+    received_wall(slam, x_m=1.0)
+    rep = slam.step(0.0, 0.0, z)
+    assert rep.removed == 1 and slam.landmarks.count == 0 and slam.ekf.n_landmarks == 0
+    assert slam.received_ids == set()
+    # supported once by our own readings: one of ours now, kept like any confirmed wall
+    slam = PolySlam(on)
+    q = received_wall(slam, x_m=1.0)
+    lifecycle.record_support(slam.landmarks, np.array([q]), 0, on.confirm_min_support)
+    assert slam.step(0.0, 0.0, z).removed == 0 and slam.landmarks.count == 1
+    # our own confirmed walls are never tested, nor received ones with the option off
+    for cfg, make in ((on, provisional_wall), (SlamConfig(), received_wall)):
+        slam = PolySlam(cfg)
+        q = make(slam, 1.0)
+        slam.landmarks.confirmed[q] = True
+        assert slam.step(0.0, 0.0, z).removed == 0 and slam.landmarks.count == 1
+
+
+def test_doubted_slots_are_removed_with_more_contradictions_than_support():
+    slam = PolySlam()
+    a, b = provisional_wall(slam, 1.0), provisional_wall(slam, 3.0)
+    lm = slam.landmarks
+    lm.confirmed[[a, b]] = True
+    lm.contradictions[[a, b]] = 1
+    assert lifecycle.slots_to_remove(lm, 10, 0, True) == []
+    assert lifecycle.slots_to_remove(lm, 10, 0, False, np.array([False, True])) == [b]
