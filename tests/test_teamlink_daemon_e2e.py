@@ -229,7 +229,7 @@ MAP_ERROR_BOUND_M = 0.12
 
 
 def test_paper_arena_robots_that_meet_exchange_maps(tmp_path: Path):
-    """The issue's end-to-end case: the paper arena, 200 steps at x5 in four processes.
+    """The issue's end-to-end case: the paper arena, 200 steps at x2 in four processes.
 
     In the simulation r2 and r3 meet (steps 148-165, 0.89 m at the closest) and r1 passes
     r2 1.81 m apart, outside the detection range (1.5 m).  Each detection is paired with
@@ -240,11 +240,13 @@ def test_paper_arena_robots_that_meet_exchange_maps(tmp_path: Path):
     is emulated seconds of the previous command; a serial timeout freezes a step.  So who
     meets whom is read from the world: every pair that mock-world saw in mutual contact for
     at least 2 s (real) must have exchanged both ways, every rendezvous must be with a robot
-    the world showed, and at least one exchange must have happened.  x5 (not x10): serial
-    I/O of 20-130 ms a period under that load is 0.1-0.65 emulated s between a step's
-    encoder and range readings.
+    the world showed, and at least one exchange must have happened.  x2 (was x5, and x10
+    before): a late command, or serial I/O of 20-130 ms a period under that load, is that
+    many times longer in emulated time; at x5 one run at load ~6 drifted so far from the
+    plan that r2 and r3 never came within detection range.  At x2: 8 of 8 with a CPU-bound
+    process beside it, ~104 s a run.
     """
-    run_team(tmp_path, "paper-ideal", "paper", timeout_s=180, scale=5, detect_period_ms=100)
+    run_team(tmp_path, "paper-ideal", "paper", timeout_s=300, scale=2, detect_period_ms=100)
     status = {rid: json.loads((tmp_path / f"state-{rid}" / "status.json").read_text())
               for rid in ("r1", "r2", "r3")}
     contacts = world_contacts(tmp_path)
