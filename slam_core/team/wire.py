@@ -701,21 +701,7 @@ def _decode_map_delta(reader: _Reader, sender_id: str) -> MapDelta:
             )
         seen[entry.landmark_id] = index
         entries.append(entry)
-    removed = []
-    removed_seen: set[int] = set()
-    for index in range(n_removed):
-        offset = reader.pos
-        (landmark_id,) = reader.take(_U32, f"removed id {index}")
-        if landmark_id in removed_seen:
-            raise WireFormatError(f"removed id {index} repeats id {landmark_id}", offset)
-        if landmark_id in seen:
-            raise WireFormatError(
-                f"removed id {index} ({landmark_id}) is also updated by entry "
-                f"{seen[landmark_id]}",
-                offset,
-            )
-        removed_seen.add(landmark_id)
-        removed.append(landmark_id)
+    removed = _take_distinct_ids(reader, n_removed, "removed id", updated=seen)
     if reader.version != VERSION_1:
         origins = _decode_provenance(reader, n_entries)
         if not any(origins):
@@ -727,6 +713,28 @@ def _decode_map_delta(reader: _Reader, sender_id: str) -> MapDelta:
         sender_id=sender_id, seq=seq, rendezvous_id=rendezvous_id, entries=tuple(entries),
         removed=tuple(removed),
     )
+
+
+def _take_distinct_ids(reader: _Reader, count: int, what: str,
+                       updated: dict[int, int] | None = None) -> list[int]:
+    """``count`` u32 landmark ids, none repeated and (with ``updated``: id -> entry index)
+    none that an entry of the same message updates."""
+    ids: list[int] = []
+    taken: set[int] = set()
+    for index in range(count):
+        offset = reader.pos
+        (landmark_id,) = reader.take(_U32, f"{what} {index}")
+        if landmark_id in taken:
+            raise WireFormatError(f"{what} {index} repeats id {landmark_id}", offset)
+        if updated is not None and landmark_id in updated:
+            raise WireFormatError(
+                f"{what} {index} ({landmark_id}) is also updated by entry "
+                f"{updated[landmark_id]}",
+                offset,
+            )
+        taken.add(landmark_id)
+        ids.append(landmark_id)
+    return ids
 
 
 def _decode_provenance(reader: _Reader, n_entries: int) -> list[list[tuple[str, int]]]:
@@ -786,14 +794,7 @@ def _decode_ack(reader: _Reader, sender_id: str) -> Ack:
         if not 1 <= count <= MAX_ENTRIES:
             raise WireFormatError(f"deferred count {count} outside 1..{MAX_ENTRIES} in a "
                                   f"version 2 Ack (none: write version 1)", offset)
-        seen: set[int] = set()
-        for index in range(count):
-            offset = reader.pos
-            (landmark_id,) = reader.take(_U32, f"deferred id {index}")
-            if landmark_id in seen:
-                raise WireFormatError(f"deferred id {index} repeats id {landmark_id}", offset)
-            seen.add(landmark_id)
-            deferred.append(landmark_id)
+        deferred = _take_distinct_ids(reader, count, "deferred id")
     return Ack(sender_id=sender_id, acked_seq=acked_seq, applied=applied,
                deferred=tuple(deferred))
 
