@@ -56,19 +56,19 @@ def record_free_space(store: LandmarkStore, c0: np.ndarray, origins: np.ndarray,
     tested = ~store.confirmed[:n] if provisional_too else np.zeros(n, bool)
     if doubted is not None:
         tested |= doubted
-    provisional = tested.nonzero()[0]
-    if not len(provisional):
+    slots = tested.nonzero()[0]
+    if not len(slots):
         return
     ends = origins + np.maximum(ranges_m - margin_m, 0.0)[:, None] * np.stack(
         [np.cos(phis), np.sin(phis)], 1)
     seg_lo, seg_hi = np.minimum(origins, ends), np.maximum(origins, ends)  # (k, 2)
-    box = store.bounding_boxes(c0)[provisional]                              # (p, 4)
+    box = store.bounding_boxes(c0)[slots]                                    # (p, 4)
     # cheap prefilter: only (landmark, ray) pairs whose boxes overlap are solved
     near = ((box[:, None, 0] <= seg_hi[None, :, 0]) & (box[:, None, 2] >= seg_lo[None, :, 0])
             & (box[:, None, 1] <= seg_hi[None, :, 1]) & (box[:, None, 3] >= seg_lo[None, :, 1]))
     near &= (ranges_m > margin_m)[None, :]
     for pi, ri in zip(*near.nonzero(), strict=True):
-        q = int(provisional[pi])
+        q = int(slots[pi])
         if store.last_contradiction_step[q] == step:
             continue
         o1, o2 = origins[ri].tolist()

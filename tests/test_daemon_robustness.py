@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_daemon_loop import STOP, commands, make_config, make_daemon, open_port
+from daemon_fixtures import make_daemon
+from test_daemon_loop import STOP, commands, make_config, open_port
 
 from drivers.khepera3 import Khepera3
 from firmware_bridge import cli
