@@ -55,6 +55,11 @@ class RobotRun:
     phantom_share: float = field(init=False)
     """Share of the mapped length farther than 10 cm from every true boundary."""
     """Fraction of the true boundary within 5 cm of the map."""
+    final_error_m: float = field(init=False)
+    """Position error at the last step (the loop-closure figure where the path is a loop)."""
+    duplicated_wall_m: float = field(init=False)
+    duplicated_walls: int = field(init=False)
+    """True wall mapped twice by distinct landmarks (metrics.duplicated_wall): length, stretches."""
     diverged_steps: int = 0
     map_full_events: int = 0
     updates: int = 0
@@ -63,6 +68,7 @@ class RobotRun:
     dead_reckoning_ate_rmse_m: float = float("nan")
     """ATE of the same seed with no range reading (odometry alone)."""
     dead_reckoning_nees_mean: float = float("nan")
+    dead_reckoning_final_error_m: float = float("nan")
     nis_sum: float = 0.0
     nis_dof: int = 0
     """NIS of every applied update row of the run, summed, and the number of rows."""
@@ -74,12 +80,16 @@ class RobotRun:
         self.nees = np.array([metrics.pose_nees(t, e, c) for t, e, c in
                               zip(self.true_poses, self.est_poses, self.pose_covs, strict=True)])
         self.ate_rmse_m = metrics.ate_rmse(self.true_poses, self.est_poses)
+        self.final_error_m = metrics.ate_rmse(self.true_poses[-1:], self.est_poses[-1:])
         to_world = lambda pts: transform_points(self.true_start_pose, pts)  # noqa: E731
         self.map_error_m, self.map_errors_m = metrics.map_error(
             self.map, distance_to_boundary, to_world)
         self.phantom_share = metrics.phantom_share(self.map, distance_to_boundary, to_world)
         self.coverage = float("nan")
+        self.duplicated_wall_m, self.duplicated_walls = float("nan"), 0
         if boundary_points is not None:
+            self.duplicated_wall_m, self.duplicated_walls = metrics.duplicated_wall(
+                self.map, boundary_points, to_world)
             pts = metrics.map_points(self.map, to_world)
             self.coverage = metrics.coverage(np.vstack(pts) if pts else np.empty((0, 2)),
                                              boundary_points)
@@ -102,6 +112,10 @@ class RobotRun:
             "true_start_pose": [float(v) for v in self.true_start_pose],
             "dead_reckoning_ate_rmse_m": self.dead_reckoning_ate_rmse_m,
             "dead_reckoning_nees_mean": self.dead_reckoning_nees_mean,
+            "final_error_m": self.final_error_m,
+            "dead_reckoning_final_error_m": self.dead_reckoning_final_error_m,
+            "duplicated_wall_m": self.duplicated_wall_m,
+            "duplicated_walls": self.duplicated_walls,
         }
 
 
@@ -231,6 +245,7 @@ def dead_reckoning(world: World, robot_id: str, seed: int, config: SlamConfig | 
 def attach_dead_reckoning(run: RobotRun, baseline: RobotRun) -> None:
     run.dead_reckoning_ate_rmse_m = baseline.ate_rmse_m
     run.dead_reckoning_nees_mean = float(np.mean(baseline.nees))
+    run.dead_reckoning_final_error_m = baseline.final_error_m
 
 
 def run_single(world: World, robot_id: str, seed: int, config: SlamConfig | None = None,

@@ -25,6 +25,7 @@ ASSOCIATIONS = ("euclidean", "mahalanobis", "jcbb")
 SCAN_ALIGNMENTS = ("off", "map")
 SHORTER_READINGS = ("extract", "drop")
 BEAM_WINDOWS = ("rho", "sigma")
+MAP_FULL_POLICIES = ("drop", "retire")
 
 
 @dataclass(frozen=True)
@@ -32,6 +33,12 @@ class SlamConfig:
     # --- map storage
     max_landmarks: int = 128
     """L_max: landmark slots preallocated in the state and covariance."""
+    map_full: str = "drop"
+    """choice (issue 14): a polynomial extracted while every slot is taken is ``drop``ped
+    (lost and counted in map_full, as in the paper's fixed state), or ``retire``: the
+    shortest landmark no range has supported for ``retire_after_steps`` steps, if shorter
+    than the new one, is marginalised out of the state and the new one takes its slot."""
+    retire_after_steps: int = 50
     degree: int = 3
     """m: polynomial degree."""
 
@@ -94,6 +101,15 @@ class SlamConfig:
     merged into it by a refit, which moves the map and never the robot); > 0: before the
     merge, the new curve's offset from the landmark is an EKF measurement of the landmark
     and the pose (gated by this chi^2, 1 dof), so re-finding an old wall corrects the pose."""
+
+    refind_gate_chi2: float = 0.0
+    """choice (issue 14): 0 = off; > 0: a freshly extracted polynomial that no landmark is
+    within the merge's reach of is tested against the landmarks as far off as the pose
+    covariance allows (its offset from each, y^2 / (H P H^T + R) below this chi^2, 1 dof);
+    the most compatible is re-found: the offset updates the pose and that landmark, then the
+    curve merges into it (re-association after a long absence, loop closure)."""
+    refind_max_angle_deg: float = 5.0
+    """refind: the curves' directions may differ by 3 sigma_theta plus this."""
 
     scan_alignment: str = "off"
     """choice (issue 14): ``off`` (the paper); ``map``: before the update, the step's beams
@@ -225,7 +241,7 @@ def validate(cfg: SlamConfig, source: str = "") -> None:
     for name in ("max_landmarks", "degree", "eps_bad", "eps_cluster", "max_clusters",
                  "cluster_max_age_steps", "update_iterations", "candidates_per_beam",
                  "jcbb_max_nodes", "confirm_min_support", "nis_window_steps",
-                 "align_max_iterations", "align_min_pairs"):
+                 "align_max_iterations", "align_min_pairs", "retire_after_steps"):
         val = getattr(cfg, name)
         _check(isinstance(val, int) and not isinstance(val, bool) and val >= 1, name,
                f"expected a positive integer, got {val!r}", source)
@@ -233,7 +249,7 @@ def validate(cfg: SlamConfig, source: str = "") -> None:
     _check(isinstance(val, int) and not isinstance(val, bool) and val >= 0,
            "provisional_max_age_steps", f"expected an integer >= 0, got {val!r}", source)
     for name, allowed in (("shorter_readings", SHORTER_READINGS),
-                          ("beam_window", BEAM_WINDOWS)):
+                          ("beam_window", BEAM_WINDOWS), ("map_full", MAP_FULL_POLICIES)):
         val = getattr(cfg, name)
         _check(val in allowed, name, f"expected one of {', '.join(allowed)}, got {val!r}",
                source)
@@ -254,6 +270,7 @@ def validate(cfg: SlamConfig, source: str = "") -> None:
                f"expected a finite number > 0, got {val!r}", source)
     for name in ("merge_min_overlap_m", "merge_gap_m", "wheel_slip_std", "shape_noise_std_m",
                  "slope_uncertainty_scale", "loop_closure_gate_chi2", "align_gate_chi2",
+                 "refind_gate_chi2", "refind_max_angle_deg",
                  "merge_gate_chi2",
                  "position_noise_std_m", "heading_noise_std_rad", "min_range_m",
                  "min_incidence_sin"):

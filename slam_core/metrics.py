@@ -82,3 +82,52 @@ def phantom_share(polynomials: list[dict],
         return float("nan")
     d = distance_to_boundary(np.vstack(pts))
     return float(np.mean(d > beyond_m)) if len(d) else float("nan")
+
+
+def duplicated_wall(polynomials: list[dict], boundary_pts: np.ndarray,
+                    to_world: Callable[[np.ndarray], np.ndarray], near_m: float = 0.30,
+                    gap_m: float = 0.05, min_stretch_m: float = 0.25
+                    ) -> tuple[float, int]:
+    """A true wall mapped twice: ``(length_m, stretches)``.
+
+    Each map point (every 0.01 m of arc) within ``near_m`` of the true boundary is given to
+    its nearest boundary sample (``boundary_pts``: consecutive samples, ~0.01 m apart, as
+    World.boundary_points gives them); a landmark covers the samples it is given, its gaps
+    up to ``gap_m`` filled.  A sample covered by two or more distinct landmarks is mapped
+    twice (an old wall and a copy of it, e.g. where a loop was not closed); runs of such
+    samples at least ``min_stretch_m`` long are counted (shorter ones are the overlapping
+    ends of consecutive pieces) and their length summed."""
+    from scipy.spatial import cKDTree
+
+    n_b = len(boundary_pts)
+    if not n_b or not polynomials:
+        return 0.0, 0
+    step = np.hypot(*np.diff(boundary_pts, axis=0).T)
+    spacing = float(np.median(step)) if len(step) else MAP_SAMPLE_STEP_M
+    fill = max(1, int(round(gap_m / spacing)))
+    tree = cKDTree(boundary_pts)
+    covered = np.zeros(n_b, np.int64)
+    for pts in map_points(polynomials, to_world):
+        d, idx = tree.query(pts, distance_upper_bound=near_m)
+        idx = np.unique(idx[np.isfinite(d)])
+        if not len(idx):
+            continue
+        mine = np.zeros(n_b, bool)
+        mine[idx] = True
+        for a, b in zip(idx[:-1], idx[1:], strict=True):
+            if 1 < b - a <= fill:
+                mine[a:b] = True
+        covered += mine
+    twice = covered >= 2
+    # runs of consecutive samples (a jump between boundary primitives ends a run)
+    joined = np.concatenate([[False], step <= 3.0 * spacing])
+    length, stretches, run = 0.0, 0, 0.0
+    for i in range(n_b + 1):
+        if i < n_b and twice[i] and run > 0 and joined[i]:
+            run += spacing
+            continue
+        if run >= min_stretch_m:
+            length += run
+            stretches += 1
+        run = spacing if i < n_b and twice[i] else 0.0
+    return length, stretches

@@ -59,6 +59,8 @@ class StepReport:
     map_full: int = 0
     removed: int = 0
     """provisional landmarks removed (contradicted or never confirmed)."""
+    retired: int = 0
+    """landmarks marginalised to free a slot for a new one (map_full = "retire")."""
     aligned: bool = False
     """the scan-to-map alignment gave the update's linearisation point (scan_alignment)."""
     align_inflated: bool = False
@@ -641,11 +643,21 @@ class PolySlam:
 
     def _insert(self, fit: PolyFit, rep: StepReport) -> None:
         """Merge a freshly extracted polynomial into the map, or augment the state."""
+        cfg = self.config
         target = self._merge_candidate(fit, exclude=-1)
+        gate = cfg.loop_closure_gate_chi2
+        if target is None and cfg.refind_gate_chi2 > 0:
+            target = self._refind_candidate(fit)
+            gate = cfg.refind_gate_chi2
         if target is not None:
-            if self.config.loop_closure_gate_chi2 > 0:
-                fit = self._refind_update(target, fit, rep)
+            if gate > 0:
+                fit = self._refind_update(target, fit, rep, gate)
             self._merge_into(target, fit, 1.0 / fit.c0_var, rep)
+            return
+        if self.landmarks.count >= self.ekf.max_landmarks and \
+                not self._retire_for(fit, rep):
+            rep.map_full += 1
+            self.map_full_events += 1
             return
         try:
             G = self._c0_pose_jacobian(fit)
@@ -661,26 +673,113 @@ class PolySlam:
         assert slot == self.landmarks.count - 1
         rep.created += 1
 
-    def _refind_update(self, slot: int, fit: PolyFit, rep: StepReport) -> PolyFit:
-        """Loop closure: the new curve ``fit`` (points taken from the current pose) re-finds
-        landmark ``slot``.  Its offset from the landmark at the middle u of their common
-        domain is a measurement of c0_slot and the pose: v_fit(u) = v_slot(u) + G (x_est - x),
-        G = d v_fit(u) / d pose; y = v_fit(u) - v_slot(u), H = [-G, 1].  Returns the fit moved
-        with the pose correction (its points were taken from the corrected pose)."""
+    def _retire_for(self, fit: PolyFit, rep: StepReport) -> bool:
+        """``map_full = "retire"``: free a slot for ``fit`` by marginalising the shortest
+        landmark that no range has supported for ``retire_after_steps`` steps, when it is
+        shorter than ``fit`` (a short fragment, not the wall being mapped now).  Removing a
+        c0 from the state is exact marginalisation: the rest of x and P are unchanged."""
+        cfg, lm = self.config, self.landmarks
+        if cfg.map_full != "retire":
+            return False
+        n = lm.count
+        idle = lm.last_support_step[:n] < self.step_count - cfg.retire_after_steps
+        idle &= lm.created_step[:n] < self.step_count - cfg.retire_after_steps
+        if not idle.any():
+            return False
+        length = lm.domain[:n, 1] - lm.domain[:n, 0]
+        length = np.where(idle, length, np.inf)
+        slot = int(np.argmin(length))
+        if length[slot] >= fit.domain[1] - fit.domain[0]:
+            return False
+        lid = int(lm.ids[slot])
+        self.provenance.pop(lid, None)
+        self.received_ids.discard(lid)
+        if lid in self._pending_merges:
+            self._pending_merges.remove(lid)
+        lm.pop(slot, self.ekf.remove_landmark(slot))
+        rep.retired += 1
+        return True
+
+    def _offset_row(self, slot: int, fit: PolyFit
+                    ) -> tuple[float, np.ndarray, float, float] | None:
+        """The new curve ``fit``'s offset from landmark ``slot`` at the middle u of their
+        common domain, as a measurement of c0_slot and the pose: ``(y, G, R, u)`` with
+        y = v_fit(u) - v_slot(u), H = [-G, 1], G = d v_fit(u) / d pose, R the fit's c0
+        variance (at least one range reading's); None on another variate axis."""
         lm, ekf = self.landmarks, self.ekf
         a = fit.axis
         if int(lm.axis[slot]) != a:
-            return fit
+            return None
         lo, hi = max(fit.domain[0], lm.domain[slot, 0]), min(fit.domain[1], lm.domain[slot, 1])
         u = 0.5 * (lo + hi) if hi > lo else min(max(0.5 * sum(fit.domain), lm.domain[slot, 0]),
                                                   lm.domain[slot, 1])
         v_fit = float(polyval(fit.shape, fit.c0, u - fit.xi_ref))
         v_lm = float(polyval(lm.shape[slot], ekf.x[3 + slot], u - lm.xi_ref[slot]))
         G = self._value_pose_jacobian(a, u, v_fit, float(polyder(fit.shape, u - fit.xi_ref)))
+        return v_fit - v_lm, G, max(fit.c0_var, self._R), u
+
+    def _refind_candidate(self, fit: PolyFit) -> int | None:
+        """Re-association after a long absence (``refind_gate_chi2 > 0``): the landmark a
+        freshly extracted curve is statistically compatible with, searched as far as the
+        pose covariance says the curve may be off, when none is within the merge's
+        Euclidean reach.
+
+        Candidates: landmarks of the same variate axis whose box is within
+        3 sqrt(||P_xy|| + σ_θ² l²) + γ_M of the curve (l: the curve's distance from the
+        robot), which share at least ``merge_min_overlap_m`` of domain with it and whose
+        direction differs by less than 3 σ_θ + ``refind_max_angle_deg``; the one of least
+        y² / S (the offset row of :meth:`_offset_row`, S = H P Hᵀ + R) inside the gate."""
+        cfg, lm, ekf = self.config, self.landmarks, self.ekf
+        if not lm.count:
+            return None
+        P = ekf.P
+        pts = sample_curve(fit.axis, fit.xi_ref, fit.shape, fit.c0, fit.domain, 5)
+        lever = float(np.max(np.hypot(*(pts - ekf.pose[:2]).T)))
+        var_theta = float(P[2, 2])
+        reach = 3.0 * math.sqrt(position_norm(P) + var_theta * lever * lever) \
+            + cfg.merge_gamma_m
+        box = lm.bounding_boxes(ekf.x[3:])
+        near = np.flatnonzero(
+            (lm.axis[: lm.count] == fit.axis)
+            & (box[:, 0] <= pts[:, 0].max() + reach) & (box[:, 2] >= pts[:, 0].min() - reach)
+            & (box[:, 1] <= pts[:, 1].max() + reach) & (box[:, 3] >= pts[:, 1].min() - reach))
+        max_angle = 3.0 * math.sqrt(var_theta) + math.radians(cfg.refind_max_angle_deg)
+        best, best_d2 = None, cfg.refind_gate_chi2
+        for slot in near.tolist():
+            lo = max(fit.domain[0], lm.domain[slot, 0])
+            hi = min(fit.domain[1], lm.domain[slot, 1])
+            if hi - lo < cfg.merge_min_overlap_m:
+                continue
+            row = self._offset_row(slot, fit)
+            if row is None:
+                continue
+            y, G, R, u = row
+            turn = math.atan(float(polyder(fit.shape, u - fit.xi_ref))) - math.atan(
+                float(polyder(lm.shape[slot], u - lm.xi_ref[slot])))
+            if abs(turn) > max_angle:
+                continue
+            q = 3 + slot
+            S = float(G @ P[:3, :3] @ G) - 2.0 * float(G @ P[:3, q]) + float(P[q, q]) + R
+            d2 = y * y / S
+            if d2 < best_d2:
+                best, best_d2 = slot, d2
+        return best
+
+    def _refind_update(self, slot: int, fit: PolyFit, rep: StepReport,
+                       gate_chi2: float) -> PolyFit:
+        """Loop closure: the new curve ``fit`` (points taken from the current pose) re-finds
+        landmark ``slot``.  Its offset from the landmark at the middle u of their common
+        domain is a measurement of c0_slot and the pose: v_fit(u) = v_slot(u) + G (x_est - x),
+        G = d v_fit(u) / d pose; y = v_fit(u) - v_slot(u), H = [-G, 1].  Returns the fit moved
+        with the pose correction (its points were taken from the corrected pose)."""
+        ekf = self.ekf
+        row = self._offset_row(slot, fit)
+        if row is None:
+            return fit
+        y, G, R, _ = row
         before = ekf.pose.copy()
-        accepted = ekf.update(np.array([v_fit - v_lm]), -G[None, :], np.ones(1),
-                              np.array([slot]), max(fit.c0_var, self._R),
-                              gate_chi2=self.config.loop_closure_gate_chi2)
+        accepted = ekf.update(np.array([y]), -G[None, :], np.ones(1), np.array([slot]), R,
+                              gate_chi2=gate_chi2)
         if not accepted[0]:
             return fit
         rep.updates += 1

@@ -112,7 +112,12 @@ def test_issue14_worlds_path_following_keeps_the_robot_in_its_corridor(name):
                            wheel_scale=np.ones(2), wheelbase_scale=1.0)
     worst = 0.0
     a, b = spec.path, np.roll(spec.path, -1, axis=0)
+    # the ring is driven once round (1520 steps) back to its start, then 4 m on over its
+    # first walls (where its loop can close)
+    round_steps = 1520 if name == "ring" else len(spec.schedule)
     for k in range(len(spec.schedule)):
+        if k == round_steps:
+            back = robot.pose.copy()
         robot.set_velocity(*spec.command(k, robot.pose))
         robot.advance(world.period_s)
         d = b - a
@@ -120,6 +125,10 @@ def test_issue14_worlds_path_following_keeps_the_robot_in_its_corridor(name):
                     0, 1)
         worst = max(worst, float(np.min(np.hypot(*(a + t[:, None] * d - robot.pose[:2]).T))))
     assert worst < 0.12
-    assert math.hypot(*(robot.pose[:2] - spec.start_pose[:2])) < 0.3
+    if name != "ring":
+        back = robot.pose
+    assert math.hypot(*(back[:2] - spec.start_pose[:2])) < 0.3
     if name == "ring":
         assert len(spec.schedule) >= 1500
+        assert abs(robot.pose[0] - spec.start_pose[0] - 4.0) < 0.3
+        assert abs(robot.pose[1] - spec.start_pose[1]) < 0.1

@@ -225,6 +225,12 @@ def summarize(runs: dict[str, list[RobotRun]], n_runs: int, seed: int) -> dict:
             "landmarks": float(np.mean([p["landmarks"] for p in per])),
             "coverage": float(np.mean([p["coverage"] for p in per])),
             "phantom_share": float(np.nanmean([p["phantom_share"] for p in per])),
+            "final_error_m": float(np.mean([p["final_error_m"] for p in per])),
+            "final_error_m_max": float(np.max([p["final_error_m"] for p in per])),
+            "dead_reckoning_final_error_m": float(np.mean([p["dead_reckoning_final_error_m"]
+                                                           for p in per])),
+            "duplicated_wall_m": float(np.mean([p["duplicated_wall_m"] for p in per])),
+            "runs_with_duplicated_wall": int(sum(p["duplicated_walls"] > 0 for p in per)),
             "diverged_runs": int(sum(p["diverged_steps"] > 0 for p in per)),
             "nees_band_95": list(metrics.nees_band(3, nees_all.shape[0])),
             "anees_in_band_fraction": _anees_in_band(nees_all),
@@ -278,6 +284,12 @@ def format_table(summary: dict, world: World, mode: str) -> str:
                  + "\nDR: dead reckoning, the same seeds with no range reading; SLAM ATE below "
                  "it in " + ", ".join(f"{rid} {r['runs_ate_below_dead_reckoning']}/{n}"
                                       for rid, r in summary["robots"].items()) + " runs.")
+    lines.append("final position error [m] mean/max (DR mean); wall mapped twice [m] "
+                 "(runs with one): " + ", ".join(
+                     f"{rid} {r['final_error_m']:.3f}/{r['final_error_m_max']:.3f} "
+                     f"({r['dead_reckoning_final_error_m']:.3f}); {r['duplicated_wall_m']:.2f} "
+                     f"({r['runs_with_duplicated_wall']}/{n})"
+                     for rid, r in summary["robots"].items()) + ".")
     return "\n".join(lines)
 
 
