@@ -43,19 +43,19 @@ def _eval(coeffs: list[float], w: float) -> tuple[float, float, float]:
     return val, der, der2
 
 
-class CurveSamples:
-    """What :func:`first_echo` needs of one landmark whatever the sensor: its curve at
-    ``_SAMPLES`` equally spaced abscissae over the domain, and for each interval between two
-    samples a disc holding every curve point over it (centre ``cu, cv``, radius ``rad``:
-    half the chord plus the chord's sag bound ``h^2 max|p''| / 8``, a little enlarged for
-    rounding).  Computed once per landmark and step, shared by the beams that look at it."""
+class CurveShape:
+    """The part of a landmark's :class:`CurveSamples` that does not depend on ``c0``: the
+    sample abscissae, ``p - c0`` there, the discs' centres along ``u`` and radii.  A
+    landmark's shape changes only when it is refitted, while ``c0`` moves with every
+    update: kept across steps, it makes the samples of a step one addition each
+    (:meth:`at`)."""
 
-    __slots__ = ("us", "vs", "cu", "cv", "rad")
+    __slots__ = ("coeffs", "xi_ref", "lo", "hi", "us", "pv", "cu", "rad")
 
-    def __init__(self, coeffs: list[float], xi_ref: float, c0: float, lo: float, hi: float
-                 ) -> None:
+    def __init__(self, coeffs: list[float], xi_ref: float, lo: float, hi: float) -> None:
+        self.coeffs, self.xi_ref, self.lo, self.hi = coeffs, xi_ref, lo, hi
         span = hi - lo
-        us, vs = [], []
+        us, pv = [], []
         for j in range(_SAMPLES):
             u = lo + span * j / (_SAMPLES - 1)
             w = u - xi_ref
@@ -63,8 +63,8 @@ class CurveSamples:
             for b in coeffs:  # Horner, the value alone (as _eval computes it)
                 val = val * w + b
             us.append(u)
-            vs.append(val * w + c0)
-        self.us, self.vs = us, vs
+            pv.append(val * w)
+        self.us, self.pv = us, pv
         # |p''| over the domain: bounded term by term at the largest |w|
         w_max = max(abs(lo - xi_ref), abs(hi - xi_ref))
         m, curv, power = len(coeffs), 0.0, 1.0
@@ -75,9 +75,40 @@ class CurveSamples:
         h = span / (_SAMPLES - 1)
         sag = 0.125 * h * h * curv
         self.cu = [0.5 * (us[j] + us[j + 1]) for j in range(_SAMPLES - 1)]
-        self.cv = [0.5 * (vs[j] + vs[j + 1]) for j in range(_SAMPLES - 1)]
-        self.rad = [0.5 * math.hypot(us[j + 1] - us[j], vs[j + 1] - vs[j]) * (1.0 + 1e-9)
+        # the chord from the c0-free values: it differs from the one of the values with c0
+        # by their rounding, far less than the radii's enlargement
+        self.rad = [0.5 * math.hypot(us[j + 1] - us[j], pv[j + 1] - pv[j]) * (1.0 + 1e-9)
                     + sag * (1.0 + 1e-9) + _SLACK_M for j in range(_SAMPLES - 1)]
+
+    def is_of(self, coeffs: list[float], xi_ref: float, lo: float, hi: float) -> bool:
+        """Made from exactly these shape coefficients, reference and domain."""
+        return (self.coeffs == coeffs and self.xi_ref == xi_ref and self.lo == lo
+                and self.hi == hi)
+
+    def at(self, c0: float) -> CurveSamples:
+        """The samples of the landmark with this shape at ``c0``."""
+        samples = CurveSamples.__new__(CurveSamples)
+        vs = samples.vs = [p + c0 for p in self.pv]
+        samples.us, samples.cu, samples.rad = self.us, self.cu, self.rad
+        samples.cv = [0.5 * (a + b) for a, b in zip(vs, vs[1:], strict=False)]
+        return samples
+
+
+class CurveSamples:
+    """What :func:`first_echo` needs of one landmark whatever the sensor: its curve at
+    ``_SAMPLES`` equally spaced abscissae over the domain, and for each interval between two
+    samples a disc holding every curve point over it (centre ``cu, cv``, radius ``rad``:
+    half the chord plus the chord's sag bound ``h^2 max|p''| / 8``, a little enlarged for
+    rounding).  Computed once per landmark and step, shared by the beams that look at it
+    (:meth:`CurveShape.at`; the constructor makes the shape too)."""
+
+    __slots__ = ("us", "vs", "cu", "cv", "rad")
+
+    def __init__(self, coeffs: list[float], xi_ref: float, c0: float, lo: float, hi: float
+                 ) -> None:
+        made = CurveShape(coeffs, xi_ref, lo, hi).at(c0)
+        self.us, self.vs, self.cu, self.cv, self.rad = made.us, made.vs, made.cu, made.cv, \
+            made.rad
 
 
 _SLACK_M = 1e-9
@@ -110,19 +141,27 @@ def first_echo(axis: int, xi_ref: float, coeffs: list[float], c0: float, lo: flo
 
     # --- nearest curve point over the domain: samples, then Newton on the stationarity
     # condition f(u) = (u - ou) + (p(u) - ov) p'(u) = 0 inside the bracketing samples
-    span = hi - lo
-    j_best, d_best = 0, math.inf
-    for j in range(_SAMPLES):
-        d = (us[j] - ou) ** 2 + (vs[j] - ov) ** 2
+    j_best, d_best, j = 0, math.inf, 0
+    for us_j, vs_j in zip(us, vs, strict=True):
+        d = (us_j - ou) ** 2 + (vs_j - ov) ** 2
         if d < d_best:
             j_best, d_best = j, d
-    a = lo + span * max(j_best - 1, 0) / (_SAMPLES - 1)
-    b = lo + span * min(j_best + 1, _SAMPLES - 1) / (_SAMPLES - 1)
+        j += 1
+    # the bracketing samples (us[j] is lo + span * j / (_SAMPLES - 1))
+    a = us[j_best - 1] if j_best > 0 else us[0]
+    b = us[j_best + 1] if j_best < _SAMPLES - 1 else us[-1]
     u = us[j_best]
     kind = FOOT
     for _ in range(12):
-        val, der, der2 = _eval(coeffs, u - xi_ref)
-        pv = val + c0 - ov
+        w = u - xi_ref
+        val = der = der2 = 0.0
+        for coef in coeffs:  # _eval, inline
+            der2 = der2 * w + 2.0 * der
+            der = der * w + val
+            val = val * w + coef
+        der2 = der2 * w + 2.0 * der
+        der = der * w + val
+        pv = val * w + c0 - ov
         f = (u - ou) + pv * der
         g = 1.0 + der * der + pv * der2
         step = f / g if g > 0.0 else (b - a) * (-0.5 if f < 0 else 0.5)
@@ -190,8 +229,8 @@ def _ray_cross(coeffs: list[float], xi_ref: float, c0: float, samples: CurveSamp
                ) -> tuple[float, float] | None:
     """Nearest t > 0 where the ray o + t d crosses the curve between two of its samples,
     and p' there; None when it crosses none.  The crossing is where
-    c(u) = d_u (p(u) - o_v) - d_v (u - o_u) changes sign, refined by safeguarded secant
-    steps (a double crossing between two samples is missed).
+    c(u) = d_u (p(u) - o_v) - d_v (u - o_u) changes sign, refined by :func:`_crossing`
+    (a double crossing between two samples is missed).
 
     A sign change is not refined when the interval's disc (:class:`CurveSamples`) lies
     wholly behind the origin along d (its t would be <= 0) or beyond ``t_max`` and the
@@ -210,32 +249,46 @@ def _ray_cross(coeffs: list[float], xi_ref: float, c0: float, samples: CurveSamp
                                                      else min(t_max, best[0])):
                 c_prev = c_next
                 continue
-            a, b, ca, cb = us[j - 1], us[j], c_prev, c_next
-            u = a
-            for _ in range(30):
-                u = b - cb * (b - a) / (cb - ca) if cb != ca else 0.5 * (a + b)
-                w = u - xi_ref
-                val = 0.0
-                for coef in coeffs:  # Horner, the value alone (as _eval computes it)
-                    val = val * w + coef
-                cu = du * (val * w + c0 - ov) - dv * (u - ou)
-                if abs(cu) < 1e-12:
-                    break
-                # keep the bracket (Illinois: halve the stale end's value)
-                if (cu <= 0.0) == (cb <= 0.0):
-                    b, cb = u, cu
-                    ca *= 0.5
-                else:
-                    a, ca = u, cu
-                    cb *= 0.5
-                if abs(b - a) < 1e-12:
-                    break
+            u = _crossing(coeffs, xi_ref, c0, ou, ov, du, dv, us[j - 1], us[j], c_prev,
+                          c_next)
             val, der, _ = _eval(coeffs, u - xi_ref)
             t = du * (u - ou) + dv * (val + c0 - ov)
             if t > 0.0 and (best is None or t < best[0]):
                 best = (t, der)
         c_prev = c_next
     return best
+
+
+def _crossing(coeffs: list[float], xi_ref: float, c0: float, ou: float, ov: float,
+              du: float, dv: float, a: float, b: float, ca: float, cb: float) -> float:
+    """The root of c(u) = d_u (p(u) - o_v) - d_v (u - o_u) between ``a`` and ``b``, where
+    c is ``ca`` and ``cb`` of opposite signs: Illinois (regula falsi whose end kept twice
+    in a row has its value halved; without that rule its convergence is about
+    bisection's), to |c| < 1e-12 or a bracket under 1e-12."""
+    u = a
+    kept = 0  # which end the last step kept: +1 a, -1 b
+    for _ in range(30):
+        u = b - cb * (b - a) / (cb - ca) if cb != ca else 0.5 * (a + b)
+        w = u - xi_ref
+        val = 0.0
+        for coef in coeffs:  # Horner, the value alone (as _eval computes it)
+            val = val * w + coef
+        cu = du * (val * w + c0 - ov) - dv * (u - ou)
+        if abs(cu) < 1e-12:
+            break
+        if (cu <= 0.0) == (cb <= 0.0):
+            b, cb = u, cu
+            if kept == 1:
+                ca *= 0.5
+            kept = 1
+        else:
+            a, ca = u, cu
+            if kept == -1:
+                cb *= 0.5
+            kept = -1
+        if abs(b - a) < 1e-12:
+            break
+    return u
 
 
 def _point_rows(axis: int, eu: float, ev: float, r: float, kind: int

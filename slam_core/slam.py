@@ -22,7 +22,7 @@ import numpy as np
 
 from slam_core import lifecycle
 from slam_core.association import Rows, chi2_gates
-from slam_core.beam_model import CurveSamples, first_echo
+from slam_core.beam_model import CurveSamples, CurveShape, first_echo
 from slam_core.clusters import ClusterSet
 from slam_core.config import SlamConfig
 from slam_core.consistency import NisMonitor
@@ -118,6 +118,8 @@ class PolySlam:
         self._cos_spec = [math.cos(b) for _, b in beams]
         self._half_rad = np.array(self._half)
         self._beam_on = any(h > 0 for h in self._half)
+        #: slot -> the beam model's samples of its shape, kept while the shape is unchanged
+        self._curve_shapes: dict[int, CurveShape] = {}
         self._joint_gates = chi2_gates(cfg.n_sensors)
 
     # ------------------------------------------------------------------ step
@@ -530,7 +532,10 @@ class PolySlam:
                 slot = slot_list[i]
                 samples = curves.get(slot)
                 if samples is None:
-                    samples = curves[slot] = CurveSamples(coeffs, xi_ref, c0, lo, hi)
+                    shape = self._curve_shapes.get(slot)
+                    if shape is None or not shape.is_of(coeffs, xi_ref, lo, hi):
+                        shape = self._curve_shapes[slot] = CurveShape(coeffs, xi_ref, lo, hi)
+                    samples = curves[slot] = shape.at(c0)
                 echo = first_echo(axis, xi_ref, coeffs, c0, lo, hi, o1, o2, phi,
                                   cos_half[sensor], half[sensor], cos_spec[sensor],
                                   self.config.corner_ends, samples)

@@ -9,7 +9,7 @@ import math
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from slam_core.beam_model import _SAMPLES, CurveSamples, _eval, first_echo
+from slam_core.beam_model import _SAMPLES, CurveSamples, CurveShape, _eval, first_echo
 
 coef = st.floats(-2.0, 2.0, allow_nan=False, allow_infinity=False)
 coord = st.floats(-4.0, 4.0, allow_nan=False, allow_infinity=False)
@@ -55,3 +55,42 @@ def test_every_curve_point_lies_in_its_intervals_disc(curve):
             u = s.us[j] + f * (s.us[j + 1] - s.us[j])
             v = _eval(coeffs, u - xi_ref)[0] + c0
             assert math.hypot(u - s.cu[j], v - s.cv[j]) <= s.rad[j]
+
+
+def test_samples_kept_across_steps_follow_a_refitted_shape():
+    """PolySlam keeps each landmark's CurveShape across steps: after a landmark's shape
+    (or domain) changes its prediction is the one made from the new shape, not the old."""
+    import numpy as np
+
+    from slam_core.slam import PolySlam
+
+    slam = PolySlam()
+    slot = slam.insert_line(np.array([-1.0, 0.6]), np.array([1.5, 0.6]))
+    slam.ekf.pose[:] = (0.0, 0.0, math.pi / 2)
+    sensor = int(np.argmin(np.abs(slam._sensor_beta)))  # the one looking ahead
+    before = slam.predicted_range(slot, sensor, 0.6)
+    assert before is not None and before[0] == first_echo(*_args(slam, slot, sensor))[0]
+    lm = slam.landmarks
+    lm.shape[slot] = [0.0, 0.3, 0.0]  # a refit bends it ...
+    lm.domain[slot] = (-0.8, 1.2)  # ... and shortens it
+    after = slam.predicted_range(slot, sensor, 0.6)
+    fresh = first_echo(*_args(slam, slot, sensor))
+    assert after is not None and after[0] == fresh[0] != before[0]
+    # the samples it used are the new shape's (a stale shape can give the same answer: its
+    # samples only start the Newton iterations and bracket the crossings)
+    kept = slam._curve_shapes[slot]
+    made = CurveShape(lm.shape[slot].tolist(), float(lm.xi_ref[slot]), -0.8, 1.2)
+    assert (kept.us, kept.pv, kept.rad) == (made.us, made.pv, made.rad)
+
+
+def _args(slam, slot: int, sensor: int) -> tuple:
+    import numpy as np
+
+    lm = slam.landmarks
+    (o1, o2), = slam._rays(np.array([sensor]))[0].tolist()
+    phi = float(slam._rays(np.array([sensor]))[1][0])
+    half, spec = slam.config.sensor_beams()[sensor]
+    lo, hi = lm.domain[slot].tolist()
+    return (int(lm.axis[slot]), float(lm.xi_ref[slot]), lm.shape[slot].tolist(),
+            float(slam.ekf.x[3 + slot]), lo, hi, o1, o2, phi, math.cos(half), half,
+            math.cos(spec), slam.config.corner_ends)

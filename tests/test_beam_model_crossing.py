@@ -1,0 +1,65 @@
+"""The beam model's cone-edge crossings (slam_core/beam_model.py, ``_crossing``: Illinois
+to |c| < 1e-12) against a reference root finder, bisection to the last bit: the first echo
+is the same within the root finder's tolerance, on random cubics, sensors and beams."""
+
+import math
+
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from slam_core import beam_model
+from slam_core.beam_model import CurveSamples, first_echo
+
+coef = st.floats(-2.0, 2.0, allow_nan=False, allow_infinity=False)
+coord = st.floats(-4.0, 4.0, allow_nan=False, allow_infinity=False)
+curves = st.tuples(st.integers(0, 1), st.lists(coef, min_size=1, max_size=5), coef,
+                   st.floats(-3.0, 3.0), st.floats(0.05, 4.0), st.floats(-1.0, 1.0))
+sensors = st.tuples(coord, coord, st.floats(-math.pi, math.pi),
+                    st.floats(math.radians(1.0), math.radians(40.0)),
+                    st.floats(math.radians(5.0), math.radians(80.0)), st.booleans())
+
+
+def bisection(coeffs, xi_ref, c0, ou, ov, du, dv, a, b, ca, cb):
+    """The crossing by bisection until the bracket cannot shrink any more."""
+    def c(u):
+        return du * (beam_model._eval(coeffs, u - xi_ref)[0] + c0 - ov) - dv * (u - ou)
+    for _ in range(200):
+        m = 0.5 * (a + b)
+        if m in (a, b):
+            break
+        cm = c(m)
+        if cm == 0.0:
+            return m
+        if (cm <= 0.0) == (ca <= 0.0):
+            a, ca = m, cm
+        else:
+            b = m
+    return 0.5 * (a + b)
+
+
+def close(x: float, y: float) -> bool:
+    return math.isclose(x, y, rel_tol=1e-6, abs_tol=1e-8)
+
+
+@settings(max_examples=600, deadline=None)
+@given(curves, sensors)
+def test_first_echo_equals_the_one_with_exact_crossings(curve, sensor):
+    axis, coeffs, c0, lo, width, shift = curve
+    hi = lo + width
+    xi_ref = lo + shift * width
+    o1, o2, phi, half, spec, corner_ends = sensor
+    args = (axis, xi_ref, coeffs, c0, lo, hi, o1, o2, phi, math.cos(half), half,
+            math.cos(spec), corner_ends, CurveSamples(coeffs, xi_ref, c0, lo, hi))
+    fast = first_echo(*args)
+    fast_crossing = beam_model._crossing
+    beam_model._crossing = bisection
+    try:
+        exact = first_echo(*args)
+    finally:
+        beam_model._crossing = fast_crossing
+    if (fast is None) != (exact is None):
+        # only for a crossing at the sensor itself, which either root rounds to t <= 0
+        assert (fast or exact)[0] < 1e-9, (fast, exact)
+    elif fast is not None:
+        assert fast[5] == exact[5] and all(
+            close(f, e) for f, e in zip(fast[:5], exact[:5], strict=True)), (fast, exact)
