@@ -94,6 +94,17 @@ class CurveShape:
         return samples
 
 
+class ShapeCache(dict[int, CurveShape]):
+    """Slot -> the :class:`CurveShape` last made for it (a filter's cache, not its state:
+    the repr names it without its content, so that a digest of a filter's attributes, e.g.
+    ``teamlink.rendezvous.slam_digest``, is the same whatever has been cached)."""
+
+    __slots__ = ()
+
+    def __repr__(self) -> str:
+        return "ShapeCache()"
+
+
 class CurveSamples:
     """What :func:`first_echo` needs of one landmark whatever the sensor: its curve at
     ``_SAMPLES`` equally spaced abscissae over the domain, and for each interval between two

@@ -22,7 +22,7 @@ import numpy as np
 
 from slam_core import lifecycle
 from slam_core.association import Rows, chi2_gates
-from slam_core.beam_model import CurveSamples, CurveShape, first_echo
+from slam_core.beam_model import CurveSamples, CurveShape, ShapeCache, first_echo
 from slam_core.clusters import ClusterSet
 from slam_core.config import SlamConfig
 from slam_core.consistency import NisMonitor
@@ -119,7 +119,7 @@ class PolySlam:
         self._half_rad = np.array(self._half)
         self._beam_on = any(h > 0 for h in self._half)
         #: slot -> the beam model's samples of its shape, kept while the shape is unchanged
-        self._curve_shapes: dict[int, CurveShape] = {}
+        self._curve_shapes = ShapeCache()
         self._joint_gates = chi2_gates(cfg.n_sensors)
 
     # ------------------------------------------------------------------ step
