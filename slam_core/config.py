@@ -143,6 +143,10 @@ class SlamConfig:
     """remove a provisional landmark with more free-space contradictions than support (off:
     measured neutral on paper-ideal, a small gain on the honest arena, and it empties the map
     of a robot whose landmarks rarely explain later readings; docs/algorithm-choices.md)."""
+    reject_behind_confirmed: bool = False
+    """a reading whose axis ray crosses a confirmed landmark (by more than
+    free_space_margin_m) before it ends is not a new boundary point: walls are opaque, so
+    it is a multipath echo (or the map is wrong there)."""
     provisional_max_age_steps: int = 0
     """remove a landmark still provisional this many steps after its creation; 0 keeps it."""
     verify_received: bool = False
@@ -199,6 +203,18 @@ class SlamConfig:
     """choice (lost in the paper's text): additive position noise std per step."""
     heading_noise_std_rad: float = math.radians(0.01)
     """paper: 0.01 deg heading process noise per step."""
+    odometry_calibration: bool = False
+    """choice: estimate the robot's systematic odometry errors in the state: the relative
+    difference of its wheel diameters, the relative error of its wheelbase and of both
+    wheels' diameter (slam_core/ekf.py).  The paper's model has only per-step noise,
+    under which the error of a constant wheel mismatch (growing with the distance driven)
+    looks impossible."""
+    wheel_ratio_prior_std: float = 0.002
+    """prior std of the relative wheel diameter difference (right minus left)."""
+    wheelbase_prior_std: float = 0.01
+    """prior std of the relative wheelbase error."""
+    wheel_scale_prior_std: float = 0.005
+    """prior std of the relative error of both wheels' diameter (the travel's scale)."""
 
     # --- initial covariance
     threshold_p0_std: tuple[float, float, float] = (0.05, 0.05, math.radians(1.0))
@@ -254,7 +270,7 @@ def validate(cfg: SlamConfig, source: str = "") -> None:
         _check(val in allowed, name, f"expected one of {', '.join(allowed)}, got {val!r}",
                source)
     for name in ("remove_contradicted", "verify_received", "exchange_confirmed_only",
-                 "corner_ends"):
+                 "corner_ends", "odometry_calibration", "reject_behind_confirmed"):
         _check(isinstance(getattr(cfg, name), bool), name,
                f"expected true or false, got {getattr(cfg, name)!r}", source)
     _check(1 <= cfg.degree <= 5, "degree", f"must be 1..5, got {cfg.degree}", source)
@@ -271,7 +287,8 @@ def validate(cfg: SlamConfig, source: str = "") -> None:
     for name in ("merge_min_overlap_m", "merge_gap_m", "wheel_slip_std", "shape_noise_std_m",
                  "slope_uncertainty_scale", "loop_closure_gate_chi2", "align_gate_chi2",
                  "refind_gate_chi2", "refind_max_angle_deg",
-                 "merge_gate_chi2",
+                 "merge_gate_chi2", "wheel_ratio_prior_std", "wheelbase_prior_std",
+                 "wheel_scale_prior_std",
                  "position_noise_std_m", "heading_noise_std_rad", "min_range_m",
                  "min_incidence_sin"):
         val = getattr(cfg, name)

@@ -1,4 +1,11 @@
-"""EKF over the augmented state ``X = [x1, x2, theta, c0_1 ... c0_n]`` with fixed storage.
+"""EKF over the augmented state ``X = [x1, x2, theta, c0_1 ... c0_n, (a, b, s)]``, fixed storage.
+
+The optional trailing ``(a, b, s)`` is the odometry calibration (off by default, as in the
+paper): ``a`` the relative difference of the wheel diameters (right minus left), ``b`` the
+relative error of the wheelbase, ``s`` the relative error of both wheels' diameter.  They
+are constant for a robot, so the errors they
+cause grow with the distance and the turn driven, which no per-step noise can describe;
+in the state, every landmark seen again estimates them (see :meth:`PolyEKF.predict`).
 
 Storage is preallocated for ``L_max`` landmarks.  The active covariance ``P`` (N x N,
 N = 3 + n) is kept *contiguous* in the first N*N entries of one flat buffer, so every step
@@ -26,15 +33,20 @@ class PolyEKF:
     """The filter of one robot.  Shapes: ``x`` (N,), ``P`` (N, N), N = 3 + n_landmarks."""
 
     def __init__(self, max_landmarks: int, initial_pose: np.ndarray,
-                 initial_cov: np.ndarray) -> None:
+                 initial_cov: np.ndarray,
+                 calibration_std: tuple[float, float, float] | None = None) -> None:
         self.max_landmarks = int(max_landmarks)
-        size = 3 + self.max_landmarks
+        #: 3 with the odometry calibration (a, b, s) at the end of the state, else 0
+        self.n_calibration = 0 if calibration_std is None else 3
+        size = 3 + self.max_landmarks + self.n_calibration
         self._x_buf = np.zeros(size)
         self._P_buf = np.zeros(size * size)
         self._PP_buf = np.zeros(size * size)  # scratch for the rank-k covariance update
         self.n_landmarks = 0
         self._x_buf[:3] = initial_pose
-        self.P[:, :] = initial_cov
+        self.P[:3, :3] = initial_cov
+        if calibration_std is not None:
+            self.P[3:, 3:] = np.diag(np.square(np.asarray(calibration_std, float)))
         self.F = np.eye(3)
         self.Q = np.zeros((3, 3))
         #: NIS y^T S^-1 y and row count of the last update's applied rows (consistency)
@@ -44,12 +56,24 @@ class PolyEKF:
     # ------------------------------------------------------------------ views
     @property
     def dim(self) -> int:
-        return 3 + self.n_landmarks
+        return 3 + self.n_landmarks + self.n_calibration
 
     @property
     def x(self) -> np.ndarray:
-        """State view (N,): pose then c0 of each landmark slot."""
+        """State view (N,): pose, c0 of each landmark slot, then the calibration if any."""
         return self._x_buf[: self.dim]
+
+    @property
+    def c0(self) -> np.ndarray:
+        """View (n,) of the landmarks' c0 (slot q is ``x[3 + q]``)."""
+        return self._x_buf[3: 3 + self.n_landmarks]
+
+    @property
+    def calibration(self) -> np.ndarray:
+        """View (3,) of ``(a, b, s)``: wheel diameter difference, wheelbase error and wheel
+        scale error (relative); empty without calibration."""
+        i = 3 + self.n_landmarks
+        return self._x_buf[i: i + self.n_calibration]
 
     @property
     def P(self) -> np.ndarray:
@@ -77,7 +101,16 @@ class PolyEKF:
         wheelbase_m : distance between the wheels (m).
         wheel_std_m : std of each increment (m) — odometry noise, mapped through G_u.
         additive_std : (m, m, rad) std of the additive process noise W.
+
+        With the calibration in the state, the true travels are taken as
+        ``dl (1 + s) (1 - a/2)`` and ``dr (1 + s) (1 + a/2)`` on a wheelbase
+        ``B = wheelbase_m (1 + b)``, and F gains the columns d(pose)/d(a, b, s)
+        (:meth:`_predict_calibrated`).
         """
+        if self.n_calibration:
+            self._predict_calibrated(delta_left_m, delta_right_m, wheelbase_m, wheel_std_m,
+                                     additive_std)
+            return
         ds = 0.5 * (delta_left_m + delta_right_m)
         dth = (delta_right_m - delta_left_m) / wheelbase_m
         x = self._x_buf
@@ -116,6 +149,56 @@ class PolyEKF:
             # P_xm <- F P_xm: rows 0 and 1 gain F[i, 2] * row 2;  P_mx = P_xm^T
             P[:2, 3:] += F[:2, 2:3] * P[2, 3:]
             P[3:, :2] = P[:2, 3:].T
+
+    def _predict_calibrated(self, dl: float, dr: float, wheelbase_m: float,
+                            wheel_std_m: tuple[float, float],
+                            additive_std: tuple[float, float, float]) -> None:
+        """:meth:`predict` with the calibration ``(a, b, s)`` at the end of the state.
+
+        Only the pose rows of F differ from I: ``F`` (the theta column, as without
+        calibration) and ``F_cal = d(pose)/d(a, b, s)`` (3, 3), so in O(N)
+
+            R = F P[pose, :] + F_cal P[cal, :]                      (3, N)
+            P[pose, :] = R,   P[pose, pose] = R[:, pose] F^T + R[:, cal] F_cal^T + Q
+        """
+        x = self._x_buf
+        i_cal = 3 + self.n_landmarks
+        a, b, s_ = x[i_cal: i_cal + 3].tolist()
+        base = wheelbase_m * (1.0 + b)
+        total, diff = dl + dr, dr - dl
+        ds = (1.0 + s_) * (0.5 * total + 0.25 * a * diff)
+        dth = (1.0 + s_) * (diff + 0.5 * a * total) / base
+        x1, x2, th = x[:3].tolist()
+        mid = th + 0.5 * dth
+        c, s = math.cos(mid), math.sin(mid)
+        x[:3] = (x1 + ds * c, x2 + ds * s, wrap_angle(th + dth))
+        F = self.F
+        F[0, 2], F[1, 2] = -ds * s, ds * c
+        # d(ds, dth)/d(a, b, s); the pose rows follow through mid = th + dth / 2
+        d_ds = (0.25 * (1.0 + s_) * diff, 0.0, ds / (1.0 + s_))
+        d_dth = (0.5 * (1.0 + s_) * total / base, -dth / (1.0 + b), dth / (1.0 + s_))
+        F_cal = np.array([[g * c - 0.5 * ds * s * h for g, h in zip(d_ds, d_dth, strict=True)],
+                          [g * s + 0.5 * ds * c * h for g, h in zip(d_ds, d_dth, strict=True)],
+                          d_dth])
+        # Q = G_u diag(sigma_l^2, sigma_r^2) G_u^T + W, G_u = d(pose)/d(dl, dr) calibrated
+        d_ds = ((1.0 + s_) * (0.5 - 0.25 * a), (1.0 + s_) * (0.5 + 0.25 * a))
+        d_dth = (-(1.0 + s_) * (1.0 - 0.5 * a) / base, (1.0 + s_) * (1.0 + 0.5 * a) / base)
+        G = np.array([[g * c - 0.5 * ds * s * h for g, h in zip(d_ds, d_dth, strict=True)],
+                      [g * s + 0.5 * ds * c * h for g, h in zip(d_ds, d_dth, strict=True)],
+                      d_dth])
+        Q = self.Q
+        np.matmul(G * np.array([wheel_std_m[0] ** 2, wheel_std_m[1] ** 2]), G.T, out=Q)
+        Q.ravel()[::4] += np.square(additive_std)
+        P = self.P
+        cal = slice(i_cal, i_cal + 3)
+        R = F @ P[:3]
+        R += F_cal @ P[cal]
+        pose_block = R[:, :3] @ F.T
+        pose_block += R[:, cal] @ F_cal.T
+        pose_block += Q
+        P[:3] = R
+        P[:3, :3] = pose_block
+        P[3:, :3] = P[:3, 3:].T
 
     # ------------------------------------------------------------------ update
     def update(self, innovations: np.ndarray, H_pose: np.ndarray, H_c0: np.ndarray,
@@ -214,6 +297,21 @@ class PolyEKF:
         self._P_buf[: new_dim * new_dim] = 0.0
         self._P_buf[: new_dim * new_dim].reshape(new_dim, new_dim)[:n, :n] = old[:n, :n]
 
+    def _move_calibration(self, shift: int) -> None:
+        """Before a landmark count change of ``shift`` (+1 or -1): the calibration rows and
+        columns (last in the state) move by ``shift`` places, its x entries too."""
+        n, m, k = self.dim, self.dim + shift, self.n_calibration
+        old = self.P.copy()
+        x_cal = self._x_buf[n - k: n].copy()
+        self._P_buf[: m * m] = 0.0
+        new = self._P_buf[: m * m].reshape(m, m)
+        keep = n - k if shift > 0 else n - k - 1  # the rows before the calibration kept
+        new[:keep, :keep] = old[:keep, :keep]
+        new[m - k:, m - k:] = old[n - k:, n - k:]
+        new[m - k:, :keep] = old[n - k:, :keep]
+        new[:keep, m - k:] = old[:keep, n - k:]
+        self._x_buf[m - k: m] = x_cal
+
     def add_landmark(self, c0: float, G_pose: np.ndarray, meas_var: float) -> int:
         """Augment the state with a new c0 (Neira-Tardos), return its slot.
 
@@ -226,14 +324,19 @@ class PolyEKF:
             raise MapFullError(
                 f"landmark store full: {self.max_landmarks} landmarks (raise max_landmarks)")
         n = self.dim
-        self._relayout(n + 1)
+        if self.n_calibration:
+            self._move_calibration(+1)
+        else:
+            self._relayout(n + 1)
+        q = 3 + self.n_landmarks  # the new landmark's row
         self.n_landmarks += 1
         P = self.P
-        cross = G_pose @ P[:3, :n]
-        P[n, :n] = cross
-        P[:n, n] = cross
-        P[n, n] = float(G_pose @ P[:3, :3] @ G_pose) + meas_var
-        self._x_buf[n] = c0
+        others = np.r_[0:q, q + 1: n + 1] if self.n_calibration else slice(0, n)
+        cross = G_pose @ P[:3, others]
+        P[q, others] = cross
+        P[others, q] = cross
+        P[q, q] = float(G_pose @ P[:3, :3] @ G_pose) + meas_var
+        self._x_buf[q] = c0
         return self.n_landmarks - 1
 
     def remove_landmark(self, slot: int) -> int:
@@ -252,6 +355,9 @@ class PolyEKF:
             P[i, :] = P[j, :]
             P[:, i] = P[:, j]
             P[i, i] = P[j, j]
-        self._relayout(self.dim - 1)
+        if self.n_calibration:
+            self._move_calibration(-1)
+        else:
+            self._relayout(self.dim - 1)
         self.n_landmarks -= 1
         return last

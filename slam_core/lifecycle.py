@@ -11,6 +11,8 @@ exchanged with the team.
 * free-space evidence: a ray whose reading is longer than where it crosses a provisional
   landmark by more than ``free_space_margin_m`` passed through where the landmark should
   have stopped it; each such step counts once against it;
+* walls are opaque: a reading whose axis ray crosses a confirmed landmark before it ends
+  is not placed as a new boundary point (``reject_behind_confirmed``);
 * removal: a provisional landmark with more contradictions than support
   (``remove_contradicted``), or still provisional ``provisional_max_age_steps`` after its
   creation (0 keeps it), is removed from the state;
@@ -45,6 +47,38 @@ def record_support(store: LandmarkStore, slots: np.ndarray, step: int,
     store.confirmed[fresh] |= store.support[fresh] >= min_support
 
 
+def _ray_crossings(store: LandmarkStore, c0: np.ndarray, slots: np.ndarray,
+                   origins: np.ndarray, phis: np.ndarray, ranges_m: np.ndarray,
+                   margin_m: float) -> list[tuple[int, int]]:
+    """The (slot, ray) pairs, slots among ``slots``, where the ray crosses the landmark
+    more than ``margin_m`` before its reading ended."""
+    if not len(slots) or not len(ranges_m):
+        return []
+    ends = origins + np.maximum(ranges_m - margin_m, 0.0)[:, None] * np.stack(
+        [np.cos(phis), np.sin(phis)], 1)
+    seg_lo, seg_hi = np.minimum(origins, ends), np.maximum(origins, ends)  # (k, 2)
+    box = store.bounding_boxes(c0)[slots]                                    # (p, 4)
+    # cheap prefilter: only (landmark, ray) pairs whose boxes overlap are solved
+    near = ((box[:, None, 0] <= seg_hi[None, :, 0]) & (box[:, None, 2] >= seg_lo[None, :, 0])
+            & (box[:, None, 1] <= seg_hi[None, :, 1]) & (box[:, None, 3] >= seg_lo[None, :, 1]))
+    near &= (ranges_m > margin_m)[None, :]
+    crossings = []
+    for pi, ri in zip(*near.nonzero(), strict=True):
+        q = int(slots[pi])
+        o1, o2 = origins[ri].tolist()
+        c, s = math.cos(phis[ri]), math.sin(phis[ri])
+        t_probe = float(ranges_m[ri]) - margin_m
+        coeffs, (lo, hi) = store.shape[q].tolist(), store.domain[q].tolist()
+        xi_ref, cq = float(store.xi_ref[q]), float(c0[q])
+        if store.axis[q] == 0:
+            hit = ray_hit(xi_ref, coeffs, cq, lo, hi, o1, o2, c, s, t_probe)
+        else:
+            hit = ray_hit(xi_ref, coeffs, cq, lo, hi, o2, o1, s, c, t_probe)
+        if hit is not None and hit[0] < t_probe:
+            crossings.append((q, int(ri)))
+    return crossings
+
+
 def record_free_space(store: LandmarkStore, c0: np.ndarray, origins: np.ndarray,
                       phis: np.ndarray, ranges_m: np.ndarray, margin_m: float,
                       step: int, *, provisional_too: bool = True,
@@ -56,37 +90,41 @@ def record_free_space(store: LandmarkStore, c0: np.ndarray, origins: np.ndarray,
     tested = ~store.confirmed[:n] if provisional_too else np.zeros(n, bool)
     if doubted is not None:
         tested |= doubted
-    slots = tested.nonzero()[0]
-    if not len(slots):
-        return
-    ends = origins + np.maximum(ranges_m - margin_m, 0.0)[:, None] * np.stack(
-        [np.cos(phis), np.sin(phis)], 1)
-    seg_lo, seg_hi = np.minimum(origins, ends), np.maximum(origins, ends)  # (k, 2)
-    box = store.bounding_boxes(c0)[slots]                                    # (p, 4)
-    # cheap prefilter: only (landmark, ray) pairs whose boxes overlap are solved
-    near = ((box[:, None, 0] <= seg_hi[None, :, 0]) & (box[:, None, 2] >= seg_lo[None, :, 0])
-            & (box[:, None, 1] <= seg_hi[None, :, 1]) & (box[:, None, 3] >= seg_lo[None, :, 1]))
-    near &= (ranges_m > margin_m)[None, :]
-    for pi, ri in zip(*near.nonzero(), strict=True):
-        q = int(slots[pi])
-        if store.last_contradiction_step[q] == step:
-            continue
-        o1, o2 = origins[ri].tolist()
-        c, s = math.cos(phis[ri]), math.sin(phis[ri])
-        t_probe = float(ranges_m[ri]) - margin_m
-        coeffs, (lo, hi) = store.shape[q].tolist(), store.domain[q].tolist()
-        xi_ref, cq = float(store.xi_ref[q]), float(c0[q])
-        if store.axis[q] == 0:
-            hit = ray_hit(xi_ref, coeffs, cq, lo, hi, o1, o2, c, s, t_probe)
-        else:
-            hit = ray_hit(xi_ref, coeffs, cq, lo, hi, o2, o1, s, c, t_probe)
-        if hit is not None and hit[0] < t_probe:
+    for q, _ in _ray_crossings(store, c0, tested.nonzero()[0], origins, phis, ranges_m,
+                               margin_m):
+        if store.last_contradiction_step[q] != step:
+            store.contradictions[q] += 1
+            store.last_contradiction_step[q] = step
+
+
+def behind_confirmed(store: LandmarkStore, c0: np.ndarray, origins: np.ndarray,
+                     phis: np.ndarray, ranges_m: np.ndarray, margin_m: float,
+                     explained_by: np.ndarray | None = None) -> np.ndarray:
+    """(k,) bool: the readings whose axis ray crosses a confirmed landmark (other than
+    ``explained_by[i]``, the landmark reading i is matched to, if given) more than
+    ``margin_m`` before the reading ended.  Walls are opaque: such a return did not come
+    straight from where the axis puts it (a multipath echo, or the map is wrong there),
+    so it is no evidence of a boundary at that point."""
+    behind = np.zeros(len(ranges_m), bool)
+    confirmed = store.confirmed[: store.count].nonzero()[0]
+    for q, ri in _ray_crossings(store, c0, confirmed, origins, phis, ranges_m, margin_m):
+        if explained_by is None or explained_by[ri] != q:
+            behind[ri] = True
+    return behind
+
+
+def record_occluded(store: LandmarkStore, slots: np.ndarray, step: int) -> None:
+    """Count against each of ``slots`` (once per step) a reading it would explain that
+    came from behind a confirmed landmark (:func:`behind_confirmed`)."""
+    for q in set(slots.tolist()):
+        if store.last_contradiction_step[q] != step:
             store.contradictions[q] += 1
             store.last_contradiction_step[q] = step
 
 
 def slots_to_remove(store: LandmarkStore, step: int, max_age_steps: int,
-                    remove_contradicted: bool, doubted: np.ndarray | None = None) -> list[int]:
+                    remove_contradicted: bool, doubted: np.ndarray | None = None,
+                    occluded_too: bool = False) -> list[int]:
     """Provisional (and ``doubted``) landmarks to drop now, in descending slot order (safe
     to remove one after the other with swap-with-last removal)."""
     n = store.count
@@ -97,9 +135,12 @@ def slots_to_remove(store: LandmarkStore, step: int, max_age_steps: int,
         drop |= provisional & contradicted
     if doubted is not None:
         drop |= doubted[:n] & contradicted
+    if occluded_too:  # only behind_confirmed counts against a confirmed landmark
+        drop |= contradicted
     if max_age_steps > 0:
         drop |= provisional & (step - store.created_step[:n] > max_age_steps)
     return sorted(drop.nonzero()[0].tolist(), reverse=True)
 
 
-__all__ = ["record_free_space", "record_support", "slots_to_remove"]
+__all__ = ["behind_confirmed", "record_free_space", "record_occluded", "record_support",
+           "slots_to_remove"]

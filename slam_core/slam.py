@@ -41,6 +41,8 @@ from slam_core.polynomial import (
 from slam_core.scan_align import AlignSettings, CurveTarget, align, body_points, check_prior
 
 SYMMETRIZE_EVERY = 10
+#: steps between the checks for landmarks extracted through a wall (reject_behind_confirmed)
+OCCLUSION_CHECK_EVERY = 10
 
 
 @dataclass
@@ -69,6 +71,8 @@ class StepReport:
     """beam model: readings rejected as longer than the first echo predicted from the map."""
     shorter: int = 0
     """beam model: readings shorter than the first echo predicted (something in between)."""
+    behind_wall: int = 0
+    """readings not mapped: their ray crosses a confirmed landmark (reject_behind_confirmed)."""
     nis: float = 0.0
     """y^T S^-1 y of the applied update rows (0 without an update)."""
     nis_dof: int = 0
@@ -94,7 +98,9 @@ class PolySlam:
     def __init__(self, config: SlamConfig | None = None) -> None:
         cfg = self.config = config or SlamConfig()
         P0 = np.diag(np.square(cfg.initial_pose_std))
-        self.ekf = PolyEKF(cfg.max_landmarks, np.zeros(3), P0)
+        calibration = ((cfg.wheel_ratio_prior_std, cfg.wheelbase_prior_std,
+                        cfg.wheel_scale_prior_std) if cfg.odometry_calibration else None)
+        self.ekf = PolyEKF(cfg.max_landmarks, np.zeros(3), P0, calibration)
         self.landmarks = LandmarkStore(cfg.max_landmarks, cfg.degree, cfg.eps_bad)
         self.clusters = ClusterSet(cfg.max_clusters, cfg.eps_cluster + 1, cfg.cluster_radius_m)
         self.p0_norm = position_norm(np.diag(np.square(cfg.threshold_p0_std)))
@@ -107,6 +113,9 @@ class PolySlam:
         self.received_ids: set[int] = set()
         self.consistency = NisMonitor(cfg.nis_window_steps)
         self._pending_merges: list[int] = []
+        #: landmark id -> where the robot was when it was extracted (reject_behind_confirmed;
+        #: not in snapshots: a restored filter does not test its earlier landmarks)
+        self._viewpoints: dict[int, np.ndarray] = {}
         self._sensor_xy = np.array([p[:2] for p in cfg.sensor_poses])
         self._sensor_beta = np.array([p[2] for p in cfg.sensor_poses])
         self._quant_var = cfg.metres_per_count**2 / 6.0
@@ -150,6 +159,8 @@ class PolySlam:
         sensors = ((z >= cfg.min_range_m) & (z <= cfg.max_range_m)).nonzero()[0]  # nan: False
         rep.ranges = k = len(sensors)
         if not k:
+            if cfg.reject_behind_confirmed and self.step_count % OCCLUSION_CHECK_EVERY == 0:
+                self._remove_seen_through_walls(rep)
             self._finish(rep, t1)
             return rep
         z = z[sensors]
@@ -195,7 +206,7 @@ class PolySlam:
                                          cfg.confirm_min_support)
         doubted = self._doubted_received() if cfg.verify_received else None
         if (cfg.remove_contradicted or doubted is not None) and n:
-            lifecycle.record_free_space(lm, ekf.x[3:], origins, phis, z,
+            lifecycle.record_free_space(lm, ekf.c0, origins, phis, z,
                                         cfg.free_space_margin_m, self.step_count,
                                         provisional_too=cfg.remove_contradicted,
                                         doubted=doubted)
@@ -213,10 +224,15 @@ class PolySlam:
             weight = 1.0 / max(position_norm(ekf.P), 1e-12)
             # landmarks are named by id here: a merge below may move slots around
             best_ids = lm.ids[best] if n else np.zeros(len(best), np.int64)
-            for p, r in zip(pts, idx, strict=True):
+            behind = (lifecycle.behind_confirmed(lm, ekf.c0, origins, phis, z[idx],
+                                                 cfg.free_space_margin_m)
+                      if cfg.reject_behind_confirmed and lm.count else None)
+            for j, (p, r) in enumerate(zip(pts, idx, strict=True)):
                 if eps[r] <= sigma:
                     rep.bad += 1
                     self._add_bad(int(best_ids[r]), p, weight, rep, int(best[r]))
+                elif behind is not None and behind[j]:
+                    rep.behind_wall += 1
                 else:
                     rep.unmapped += 1
                     self._add_unmapped(p, weight, rep)
@@ -229,12 +245,15 @@ class PolySlam:
         if doubted is not None:  # extraction may have moved slots: by id again
             doubted = self._doubted_received()
         for slot in lifecycle.slots_to_remove(lm, self.step_count, cfg.provisional_max_age_steps,
-                                              cfg.remove_contradicted, doubted):
+                                              cfg.remove_contradicted, doubted,
+                                              occluded_too=cfg.reject_behind_confirmed):
             lid = int(lm.ids[slot])
             self.provenance.pop(lid, None)
             self.received_ids.discard(lid)
             lm.pop(slot, ekf.remove_landmark(slot))
             rep.removed += 1
+        if cfg.reject_behind_confirmed and self.step_count % OCCLUSION_CHECK_EVERY == 0:
+            self._remove_seen_through_walls(rep)
         self.clusters.expire(self.step_count, cfg.cluster_max_age_steps)
         self._finish(rep, t2)
         return rep
@@ -269,7 +288,7 @@ class PolySlam:
         G = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         P = ekf.P
         P[:3, :3] = F @ P[:3, :3] @ F.T + G @ np.asarray(cov, float) @ G.T
-        if ekf.n_landmarks:
+        if ekf.dim > 3:
             P[:3, 3:] = F @ P[:3, 3:]
             P[3:, :3] = P[:3, 3:].T
 
@@ -316,12 +335,12 @@ class PolySlam:
         cfg, ekf, lm = self.config, self.ekf, self.landmarks
         pose = ekf.pose
         reach = cfg.max_range_m + cfg.align_window_m
-        box = lm.bounding_boxes(ekf.x[3:])
+        box = lm.bounding_boxes(ekf.c0)
         near = np.flatnonzero((box[:, 0] <= pose[0] + reach) & (box[:, 2] >= pose[0] - reach)
                               & (box[:, 1] <= pose[1] + reach) & (box[:, 3] >= pose[1] - reach))
         if not len(near):
             return None
-        target = CurveTarget.from_store(lm, ekf.x[3:], near)
+        target = CurveTarget.from_store(lm, ekf.c0, near)
         pts = body_points(self._sensor_xy[sensors], self._sensor_beta[sensors], z)
         settings = AlignSettings(window_start_m=cfg.align_window_m,
                                  window_end_m=cfg.sigma_min_m,
@@ -360,7 +379,7 @@ class PolySlam:
         k = len(sensors)
         # candidates: landmarks whose bounding box may reach into the beam (its circumscribed
         # circle seen from the sensor overlaps the cone) within the maximum range
-        box = lm.bounding_boxes(ekf.x[3:])
+        box = lm.bounding_boxes(ekf.c0)
         centre = 0.5 * (box[:, :2] + box[:, 2:])
         radius = 0.5 * np.hypot(box[:, 2] - box[:, 0], box[:, 3] - box[:, 1]) + 0.01
         d = centre[None, :, :] - origins[:, None, :]
@@ -395,6 +414,8 @@ class PolySlam:
                 else:
                     consumed[b] = True
                     rows.append(i)
+            if rows and cfg.reject_behind_confirmed:
+                rows = self._drop_occluded(rows, beam, slot, origins, phis, z, rep)
             if rows:
                 r = np.array(rows)
                 accepted = ekf.update(y[r], H_pose[r], H_c0[r], slot[r], self._R,
@@ -410,6 +431,48 @@ class PolySlam:
         best, eps = self._nearest_landmarks(origins, phis, z)
         return consumed, best, eps
 
+    def _drop_occluded(self, rows: list[int], beam: np.ndarray, slot: np.ndarray,
+                       origins: np.ndarray, phis: np.ndarray, z: np.ndarray,
+                       rep: StepReport) -> list[int]:
+        """The rows (candidate i: reading ``beam[i]`` on landmark ``slot[i]``) whose reading
+        does not come from behind another confirmed landmark; the others count against
+        their landmark (lifecycle.record_occluded)."""
+        r = np.array(rows)
+        b = beam[r]
+        behind = lifecycle.behind_confirmed(self.landmarks, self.ekf.c0, origins[b], phis[b],
+                                            z[b], self.config.free_space_margin_m,
+                                            explained_by=slot[r])
+        if not behind.any():
+            return rows
+        rep.behind_wall += int(np.count_nonzero(behind))
+        lifecycle.record_occluded(self.landmarks, slot[r[behind]], self.step_count)
+        return r[~behind].tolist()
+
+    def _remove_seen_through_walls(self, rep: StepReport) -> None:
+        """Remove each landmark that could only have been seen through a confirmed one: from
+        where it was extracted, the lines of sight to most of its curve cross a confirmed
+        landmark.  Walls are opaque, so its readings were multipath echoes (a wall mapped
+        later shows it: the phantom was extracted before the wall it hides behind)."""
+        lm, ekf = self.landmarks, self.ekf
+        for lid in list(self._viewpoints):
+            slot = self._slot_of(lid)
+            if slot is None:
+                del self._viewpoints[lid]
+                continue
+            pts = lm.curve_points(slot, ekf.x[3 + slot], 5)[1:4]
+            d = pts - self._viewpoints[lid]
+            dist = np.hypot(d[:, 0], d[:, 1])
+            behind = lifecycle.behind_confirmed(
+                lm, ekf.c0, np.repeat(self._viewpoints[lid][None], 3, 0),
+                np.arctan2(d[:, 1], d[:, 0]), dist, self.config.free_space_margin_m,
+                explained_by=np.full(3, slot))
+            if np.count_nonzero(behind) >= 2:
+                del self._viewpoints[lid]
+                self.provenance.pop(lid, None)
+                self.received_ids.discard(lid)
+                lm.pop(slot, ekf.remove_landmark(slot))
+                rep.removed += 1
+
     def _nearest_landmarks(self, origins: np.ndarray, phis: np.ndarray, z: np.ndarray
                            ) -> tuple[np.ndarray, np.ndarray]:
         """Each ray's axis point (origin + z along the heading): the landmark of least
@@ -422,7 +485,7 @@ class PolySlam:
         np.multiply(z, np.cos(phis), out=points[:, 0])
         np.multiply(z, np.sin(phis), out=points[:, 1])
         points += origins
-        err = lm.approximation_error(points, self.ekf.x[3:])
+        err = lm.approximation_error(points, self.ekf.c0)
         best = np.argmin(err, axis=1)
         return best, err[self._row_index[:k], best]
 
@@ -435,7 +498,7 @@ class PolySlam:
         origins, phis = self._rays(sensors)
         cos_phi, sin_phi = np.cos(phis), np.sin(phis)
         points = origins + z[:, None] * np.stack([cos_phi, sin_phi], 1)
-        err = lm.approximation_error(points, ekf.x[3:])
+        err = lm.approximation_error(points, ekf.c0)
         mask = err <= window_m
         # only points inside a landmark's domain: a ray that meets a curve near the measured
         # range does so there (beyond an endpoint the point extends the curve via Q_bad)
@@ -676,6 +739,8 @@ class PolySlam:
         self.landmarks.append(fit.axis, fit.xi_ref, fit.shape, fit.domain, self.step_count)
         self.landmarks.slope_var[slot] = self._slope_variance(fit)
         assert slot == self.landmarks.count - 1
+        if self.config.reject_behind_confirmed:
+            self._viewpoints[int(self.landmarks.ids[slot])] = self.ekf.pose[:2].copy()
         rep.created += 1
 
     def _retire_for(self, fit: PolyFit, rep: StepReport) -> bool:
@@ -845,7 +910,7 @@ class PolySlam:
             return None
         # cheap prefilter: only landmarks whose box comes within gamma_M of the new curve's
         pts = sample_curve(fit.axis, fit.xi_ref, fit.shape, fit.c0, fit.domain, 5)
-        box = self.landmarks.bounding_boxes(self.ekf.x[3:])
+        box = self.landmarks.bounding_boxes(self.ekf.c0)
         g = self.config.merge_gamma_m
         near = ((box[:, 0] <= pts[:, 0].max() + g) & (box[:, 2] >= pts[:, 0].min() - g)
                 & (box[:, 1] <= pts[:, 1].max() + g) & (box[:, 3] >= pts[:, 1].min() - g))

@@ -136,7 +136,8 @@ def check_meta(meta: Mapping[str, Any]) -> None:
 def slam_to_plain(slam: PolySlam) -> dict[str, np.ndarray]:
     """Copy of the filter's complete mutable state.
 
-    Keys: ``ekf.x`` (N,), ``ekf.P`` (N, N), N = 3 + n landmarks; ``lm.*`` the first n rows
+    Keys: ``ekf.x`` (N,), ``ekf.P`` (N, N), N = 3 + n landmarks (+ 3 with the odometry
+    calibration); ``lm.*`` the first n rows
     of each :class:`~slam_core.landmarks.LandmarkStore` array and ``lm.next_id``;
     ``cl.*`` the whole :class:`~slam_core.clusters.ClusterSet` (empty clusters included:
     their ``last_step`` decides which slot is reused); ``step_count``, ``map_full_events``.
@@ -254,7 +255,7 @@ def _provenance_from_plain(plain: Mapping[str, np.ndarray], ids: np.ndarray, con
 
 def _expected_layout(config: SlamConfig, n: int) -> dict[str, tuple[str, tuple[int, ...]]]:
     """dtype and shape of every plain key for ``n`` landmarks."""
-    dim = 3 + n
+    dim = 3 + n + (3 if config.odometry_calibration else 0)
     f8, i8, i1 = "<f8", "<i8", "|i1"
     capacity = config.eps_cluster + 1
     return {
@@ -314,7 +315,9 @@ def slam_from_plain(plain: Mapping[str, np.ndarray], config: SlamConfig) -> Poly
     x = plain.get("ekf.x")
     _check(isinstance(x, np.ndarray) and x.ndim == 1 and len(x) >= 3, "ekf.x",
            "missing or not a 1-d array of at least 3 values")
-    n = len(x) - 3
+    n = len(x) - 3 - (3 if config.odometry_calibration else 0)
+    _check(n >= 0, "ekf.x", f"{len(x)} values: too few for the pose and the odometry "
+           "calibration of this configuration")
     _check(n <= config.max_landmarks, "ekf.x",
            f"{n} landmarks exceed max_landmarks = {config.max_landmarks}")
     layout = _expected_layout(config, n)

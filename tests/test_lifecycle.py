@@ -180,3 +180,47 @@ def test_doubted_slots_are_removed_with_more_contradictions_than_support():
     lm.contradictions[[a, b]] = 1
     assert lifecycle.slots_to_remove(lm, 10, 0, True) == []
     assert lifecycle.slots_to_remove(lm, 10, 0, False, np.array([False, True])) == [b]
+
+
+# --------------------------------------------------------------- walls are opaque
+def test_a_landmark_extracted_through_a_wall_mapped_later_is_removed():
+    """Multipath: a far landmark is extracted before the wall in front of it is mapped;
+    once that wall is confirmed, the lines of sight from where the far one was extracted
+    cross it, so the far one was never seen directly."""
+    cfg = replace(SlamConfig(), reject_behind_confirmed=True)
+    slam = PolySlam(cfg)
+    far = provisional_wall(slam, x_m=2.5)
+    beside = provisional_wall(slam, x_m=0.5, half_m=0.3)  # in front of the wall: seen
+    far_id, beside_id = (int(slam.landmarks.ids[q]) for q in (far, beside))
+    no_ranges = np.full(cfg.n_sensors, np.nan)
+    for _ in range(10):
+        slam.step(0.0, 0.0, no_ranges)
+    assert slam.landmarks.count == 2  # nothing in between yet: both kept
+    slam.insert_line(np.array([1.5, -1.0]), np.array([1.5, 1.0]))  # the wall, confirmed
+    removed = sum(slam.step(0.0, 0.0, no_ranges).removed for _ in range(10))
+    ids = set(slam.landmarks.ids[: slam.landmarks.count].tolist())
+    assert removed == 1 and far_id not in ids and beside_id in ids
+
+
+def test_without_the_option_a_landmark_behind_a_wall_stays():
+    slam = PolySlam(SlamConfig())
+    provisional_wall(slam, x_m=2.5)
+    slam.insert_line(np.array([1.5, -1.0]), np.array([1.5, 1.0]))
+    no_ranges = np.full(slam.config.n_sensors, np.nan)
+    assert sum(slam.step(0.0, 0.0, no_ranges).removed for _ in range(20)) == 0
+    assert slam.landmarks.count == 2
+
+
+def test_readings_from_behind_a_confirmed_wall_are_flagged_but_not_its_own():
+    slam = PolySlam(SlamConfig())
+    wall = slam.insert_line(np.array([1.0, -1.0]), np.array([1.0, 1.0]))
+    lm = slam.landmarks
+    origins = np.zeros((3, 2))
+    phis = np.array([0.0, 0.0, math.pi])
+    ranges = np.array([2.0, 0.95, 2.0])  # through the wall; short of it; away from it
+    behind = lifecycle.behind_confirmed(lm, slam.ekf.c0, origins, phis, ranges, 0.1)
+    assert behind.tolist() == [True, False, False]
+    # the reading matched to the wall itself is not "behind" it
+    mine = lifecycle.behind_confirmed(lm, slam.ekf.c0, origins, phis, ranges, 0.1,
+                                      explained_by=np.array([wall, -1, -1]))
+    assert mine.tolist() == [False, False, False]

@@ -237,6 +237,10 @@ def fuse(slam: PolySlam, transform_prior: FrameTransform, rest_cov: np.ndarray,
     P[:, :] = PZ[:n, :n]
 
     dt = t_offset()
+    # where the old state's entries are as landmarks are added: the odometry calibration,
+    # if any, stays last in the state and moves by one place per landmark
+    n_before = 3 + ekf.n_landmarks
+    old_rows = np.arange(n) if ekf.n_calibration else slice(0, n)
     added_rows = np.empty(len(new), np.intp)  # state rows and g's of the landmarks added
     added_g = np.empty((len(new), 3))
     n_added = 0
@@ -254,7 +258,9 @@ def fuse(slam: PolySlam, transform_prior: FrameTransform, rest_cov: np.ndarray,
         slot = ekf.add_landmark(c0, np.zeros(3), var)
         m = 3 + slot
         Pn = ekf.P
-        Pn[m, :n] = Pn[:n, m] = g @ PZ[t_cols, :n]
+        if ekf.n_calibration:
+            old_rows[n_before:] = np.arange(n_before, n) + n_added + 1
+        Pn[m, old_rows] = Pn[old_rows, m] = g @ PZ[t_cols, :n]
         if n_added:  # with the other new landmarks, through t (vectorised: up to ~100)
             rows = added_rows[:n_added]
             Pn[m, rows] = Pn[rows, m] = added_g[:n_added] @ (g @ PZ[t_cols, t_cols])
