@@ -418,7 +418,9 @@ class PolySlam:
                 rows = self._drop_occluded(rows, beam, slot, origins, phis, z, rep)
             if rows:
                 r = np.array(rows)
-                accepted = ekf.update(y[r], H_pose[r], H_c0[r], slot[r], self._R,
+                b = beam[r]
+                R = self._row_noise(slot[r], origins[b], phis[b], z[b] - y[r], H_c0[r])
+                accepted = ekf.update(y[r], H_pose[r], H_c0[r], slot[r], R,
                                       gate_chi2=cfg.beam_gate_chi2)
                 rep.updates = int(np.count_nonzero(accepted))
                 rep.gated = len(r) - rep.updates
@@ -515,16 +517,23 @@ class PolySlam:
         y, H_pose, H_c0, ok = self._range_rows(slot, sensors[beam], origins[beam],
                                                phis[beam], z[beam])
         beam, slot, y, H_pose, H_c0 = beam[ok], slot[ok], y[ok], H_pose[ok], H_c0[ok]
-        R = np.full(len(y), self._R)
-        scale = cfg.slope_uncertainty_scale
-        if scale > 0 and len(y):
-            # range variance from the slope's: var(b_1) (w dt/dc0)^2, w = u_hit - xi_ref
-            t = z[beam] - y
-            on_x1 = lm.axis[slot] == 0
-            u = np.where(on_x1, origins[beam, 0] + t * cos_phi[beam],
-                         origins[beam, 1] + t * sin_phi[beam])
-            R += scale * scale * lm.slope_var[slot] * ((u - lm.xi_ref[slot]) * H_c0) ** 2
+        R = self._row_noise(slot, origins[beam], phis[beam], z[beam] - y, H_c0)
+        R = np.full(len(y), R) if np.isscalar(R) else R
         return Rows(y, H_pose.reshape(-1, 3), H_c0, slot, R), beam
+
+    def _row_noise(self, slots: np.ndarray, origins: np.ndarray, phis: np.ndarray,
+                   t: np.ndarray, H_c0: np.ndarray) -> np.ndarray | float:
+        """R of range rows on ``slots`` whose predicted echo is ``t`` along the axis: the
+        scalar range + shape variance, plus with ``slope_uncertainty_scale = s`` the
+        slope's: s^2 var(b_1) (w dt/dc0)^2, w = u_hit - xi_ref."""
+        scale = self.config.slope_uncertainty_scale
+        if scale <= 0 or not len(t):
+            return self._R
+        lm = self.landmarks
+        u = np.where(lm.axis[slots] == 0, origins[:, 0] + t * np.cos(phis),
+                     origins[:, 1] + t * np.sin(phis))
+        return self._R + scale * scale * lm.slope_var[slots] * (
+            (u - lm.xi_ref[slots]) * H_c0) ** 2
 
     def _slope_variance(self, fit: PolyFit) -> float:
         """var(b_1) of a new or refitted shape: the fit's plus the heading variance of the
