@@ -817,7 +817,7 @@ class PolySlam:
         var_theta = float(P[2, 2])
         reach = 3.0 * math.sqrt(position_norm(P) + var_theta * lever * lever) \
             + cfg.merge_gamma_m
-        box = lm.bounding_boxes(ekf.x[3:])
+        box = lm.bounding_boxes(ekf.c0)
         near = np.flatnonzero(
             (lm.axis[: lm.count] == fit.axis)
             & (box[:, 0] <= pts[:, 0].max() + reach) & (box[:, 2] >= pts[:, 0].min() - reach)
