@@ -601,7 +601,7 @@ class Daemon:
         """The status document (see :mod:`firmware_bridge.daemon.status`)."""
         slam, cfg = self.slam, self.cfg
         pose, cov = slam.ekf.pose, slam.ekf.pose_cov
-        std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        std = [math.sqrt(max(v, 0.0)) for v in cov.diagonal().tolist()]
         totals = self.counter_totals()
         link = {k: totals.get(k, 0) for k in (
             "commands", "retries", "timeouts", "protocol_errors", "discarded_lines",
@@ -623,7 +623,7 @@ class Daemon:
             "resumed_from_step": self.resumed_from,
             "pose": {"x_m": float(pose[0]), "y_m": float(pose[1]),
                      "theta_deg": math.degrees(float(pose[2])),
-                     "std": [float(std[0]), float(std[1]), math.degrees(float(std[2]))]},
+                     "std": [std[0], std[1], math.degrees(std[2])]},
             "landmarks": slam.landmarks.count, "clusters": slam.clusters.n_active,
             "confirmed_landmarks": int(np.count_nonzero(
                 slam.landmarks.confirmed[:slam.landmarks.count])),
