@@ -212,6 +212,27 @@ def run_team(world: World, seed: int, config: SlamConfig | None = None,
     return TeamSimulation(world, seed, config, exchange=exchange).run(on_step)
 
 
+def seen_by_both(world: World, hits_a: np.ndarray, hits_b: np.ndarray,
+                 near_m: float = 0.1) -> tuple[np.ndarray, np.ndarray] | None:
+    """The boundary sampled every 1 cm and the mask of the samples both robots observed (a
+    true ray hit of each within ``near_m``); None when one robot hit nothing."""
+    boundary = world.boundary_points(0.01)
+    seen = np.ones(len(boundary), bool)
+    for hits in (hits_a, hits_b):
+        pts = hits.reshape(-1, 2)
+        pts = pts[np.all(np.isfinite(pts), axis=1)]
+        if not len(pts):
+            return None
+        d, _ = cKDTree(pts).query(boundary)
+        seen &= d <= near_m
+    return boundary, seen
+
+
+def _world_map_points(run: RobotRun) -> np.ndarray:
+    pts = metrics.map_points(run.map, lambda p: transform_points(run.true_start_pose, p))
+    return np.vstack(pts) if pts else np.empty((0, 2))
+
+
 def common_part_scores(run: RobotRun, world: World, hits_a: np.ndarray, hits_b: np.ndarray,
                        near_m: float = 0.1, within_m: float = 0.05) -> tuple[float, float]:
     """(nu, coverage) restricted to the boundary both robots observed.
@@ -221,25 +242,52 @@ def common_part_scores(run: RobotRun, world: World, hits_a: np.ndarray, hits_b: 
     the map points whose nearest boundary sample is seen by both (nan when none);
     coverage: fraction of the seen-by-both samples with a map point within ``within_m``.
     """
-    boundary = world.boundary_points(0.01)
-    seen = np.ones(len(boundary), bool)
-    for hits in (hits_a, hits_b):
-        pts = hits.reshape(-1, 2)
-        pts = pts[np.all(np.isfinite(pts), axis=1)]
-        if not len(pts):
-            return float("nan"), float("nan")
-        d, _ = cKDTree(pts).query(boundary)
-        seen &= d <= near_m
+    seen_mask = seen_by_both(world, hits_a, hits_b, near_m)
+    if seen_mask is None:
+        return float("nan"), float("nan")
+    boundary, seen = seen_mask
     if not seen.any():
         return float("nan"), float("nan")
-    pts = metrics.map_points(run.map, lambda p: transform_points(run.true_start_pose, p))
-    pts = np.vstack(pts) if pts else np.empty((0, 2))
+    pts = _world_map_points(run)
     if not len(pts):
         return float("nan"), 0.0
     d, idx = cKDTree(boundary).query(pts)
     on_common = seen[idx]
     nu = float(d[on_common].mean()) if on_common.any() else float("nan")
     return nu, metrics.coverage(pts, boundary[seen], within_m)
+
+
+def common_part_split(team: RobotRun, single: RobotRun, world: World, hits_a: np.ndarray,
+                      hits_b: np.ndarray, near_m: float = 0.1, within_m: float = 0.05
+                      ) -> dict[str, float]:
+    """The common part (:func:`common_part_scores`) split by what the robot mapped alone:
+    ``own_team``/``own_single``: nu of each map's points over the samples the robot's map
+    *alone* covers (within ``within_m``): there the team map holds the robot's own
+    evidence, and the exchange should not make it worse; ``rest_team``: nu of the team
+    map's points over the other common samples (mostly received curves), and
+    ``rest_share`` the fraction of the team map's common points that lie there."""
+    nan = float("nan")
+    out = {"own_team": nan, "own_single": nan, "rest_team": nan, "rest_share": nan}
+    seen_mask = seen_by_both(world, hits_a, hits_b, near_m)
+    if seen_mask is None:
+        return out
+    boundary, seen = seen_mask
+    alone, with_team = _world_map_points(single), _world_map_points(team)
+    if not len(alone) or not len(with_team):
+        return out
+    tree = cKDTree(boundary)
+    covered = cKDTree(alone).query(boundary)[0] <= within_m
+    for key, pts in (("own_single", alone), ("own_team", with_team)):
+        d, idx = tree.query(pts)
+        on = seen[idx] & covered[idx]
+        out[key] = float(d[on].mean()) if on.any() else nan
+    d, idx = tree.query(with_team)
+    rest = seen[idx] & ~covered[idx]
+    if rest.any():
+        out["rest_team"] = float(d[rest].mean())
+    if seen[idx].any():
+        out["rest_share"] = float(np.count_nonzero(rest) / np.count_nonzero(seen[idx]))
+    return out
 
 
 @dataclass
@@ -249,7 +297,10 @@ class TeamJob:
     team: TeamRun
     single: dict[str, RobotRun]
     common_error: dict[str, dict[str, float]]
-    """robot -> {"team", "single"}: nu on the boundary part it and its rendezvous peer saw."""
+    """robot -> {"team", "single"}: nu on the boundary part it and its rendezvous peer saw;
+    its coverage; and that part split by what the robot mapped alone
+    (:func:`common_part_split`: ``own_team``, ``own_single``, ``rest_team``,
+    ``rest_share``)."""
 
 
 def run_team_job(job: tuple[World, int, SlamConfig | None],
@@ -273,7 +324,9 @@ def run_team_job(job: tuple[World, int, SlamConfig | None],
             nu_team, cov_team = common_part_scores(team.runs[rid], world, hits_a, hits_b)
             nu_single, cov_single = common_part_scores(single[rid], world, hits_a, hits_b)
             common[rid] = {"peer": other, "team": nu_team, "single": nu_single,
-                           "coverage_team": cov_team, "coverage_single": cov_single}
+                           "coverage_team": cov_team, "coverage_single": cov_single,
+                           **common_part_split(team.runs[rid], single[rid], world, hits_a,
+                                               hits_b)}
     return TeamJob(team=team, single=single, common_error=common)
 
 

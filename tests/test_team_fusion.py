@@ -55,7 +55,8 @@ def _noisy_wall(rng, wall, frame_pose):
     return a + shift, b + shift
 
 
-def _scenario(seed: int, align: bool, angle_rows: bool = False):
+def _scenario(seed: int, align: bool, angle_rows: bool = False, own_fixed: bool = False,
+              keep: list | None = None):
     rng = np.random.default_rng(seed)
     start_l = np.array([rng.uniform(-2, 2), rng.uniform(-2, 2), rng.uniform(-math.pi, math.pi)])
     now_j = np.array([1.0, 0.5, rng.uniform(-math.pi, math.pi)])
@@ -77,8 +78,10 @@ def _scenario(seed: int, align: bool, angle_rows: bool = False):
                         slam_j.ekf.pose_cov.copy(), POSE_COV, DET_COV)
     entries, _ = map_delta_entries(slam_l, PeerLedger())
     delta = wire.decode(wire.encode(wire.MapDelta("l", 1, 1, entries, ())))
+    if keep is not None:  # the receiver's state and the transform before the fusion
+        keep += [slam_j.ekf.x.copy(), slam_j.ekf.P.copy(), T]
     report = integrate_map_delta(slam_j, delta, T, POSE_COV, DET_COV, align=align,
-                                 angle_rows=angle_rows)
+                                 angle_rows=angle_rows, own_fixed=own_fixed)
     return slam_j, true_j, report
 
 
@@ -92,12 +95,14 @@ def _nees(slam: PolySlam, true_pose: np.ndarray) -> tuple[float, int]:
     return float(e @ np.linalg.solve(slam.ekf.P, e)), slam.ekf.dim
 
 
-@pytest.mark.parametrize("align, angle_rows", [(False, False), (True, False), (True, True)])
-def test_fused_state_is_consistent_over_seeds(align, angle_rows):
+@pytest.mark.parametrize("align, angle_rows, own_fixed",
+                         [(False, False, False), (True, False, False), (True, True, False),
+                          (True, False, True)])
+def test_fused_state_is_consistent_over_seeds(align, angle_rows, own_fixed):
     values, dims = [], set()
     fused = created = 0
     for seed in range(100):
-        slam, true_pose, report = _scenario(seed, align, angle_rows)
+        slam, true_pose, report = _scenario(seed, align, angle_rows, own_fixed)
         fused += report.merged
         created += report.created
         value, dim = _nees(slam, true_pose)
@@ -164,3 +169,28 @@ def test_a_received_wall_far_off_is_gated_not_fused():
                                  np.eye(3) * 1e-8, np.diag([1e-8] * 3), align=False)
     assert report.gated == 1 and report.merged == 0
     assert slam_j.ekf.x[3] == c0
+
+
+def test_own_fixed_never_moves_our_estimate_and_still_calibrates_the_transform():
+    """own_fixed (Schmidt update): over 30 drawn scenarios our pose and landmarks, and
+    their covariance, are bit for bit as before, yet the fused overlap shrinks the
+    transform's heading variance (what the new curve is inserted with) against the
+    detection's; without own_fixed the same overlaps move our estimate."""
+    shrink, moved = [], 0
+    for seed in range(30):
+        keep: list = []
+        slam, _, report = _scenario(seed, align=True, own_fixed=True, keep=keep)
+        x0, P0, T = keep
+        assert report.merged >= 1 and report.created >= 1
+        n = len(x0)
+        assert np.array_equal(slam.ekf.x[:n], x0)
+        assert np.array_equal(slam.ekf.P[:n, :n], P0)
+        J = T.jac_pose_j
+        prior = J @ P0[:3, :3] @ J.T + T.jac_pose_l @ POSE_COV @ T.jac_pose_l.T \
+            + T.jac_detection @ DET_COV @ T.jac_detection.T
+        shrink.append(report.transform_cov[2, 2] / prior[2, 2])
+        keep = []
+        slam, _, _ = _scenario(seed, align=True, own_fixed=False, keep=keep)
+        moved += not np.array_equal(slam.ekf.x[:n], keep[0])
+    assert max(shrink) < 1.0 and float(np.median(shrink)) < 0.95
+    assert moved == 30

@@ -49,3 +49,33 @@ def test_team_run_is_deterministic():
     b = TeamSimulation(world, 5).run()
     assert a.runs["r3"].map == b.runs["r3"].map
     assert a.counters["r3"].bytes_sent == b.counters["r3"].bytes_sent
+
+
+def test_common_part_split_tells_own_evidence_from_received_curves():
+    """A team map = the alone map (exact, on the first half of a wall) + a curve 4 cm off
+    over the second half: the own part scores as alone, the rest as the received curve."""
+    from types import SimpleNamespace
+
+    from firmware_bridge.team_simulation import common_part_split
+    from slam_core.slam import PolySlam
+
+    world = load_world("paper-ideal")
+    seg = max(world.segments, key=lambda s: np.hypot(s[2] - s[0], s[3] - s[1]))
+    a, b = seg[:2], seg[2:]
+    mid = 0.5 * (a + b)
+    normal = np.array([-(b - a)[1], (b - a)[0]]) / np.hypot(*(b - a))
+    alone, team = PolySlam(), PolySlam()
+    alone.insert_line(a, mid)
+    team.insert_line(a, mid)
+    team.insert_line(mid + 0.04 * normal, b + 0.04 * normal)
+
+    def run(slam):
+        return SimpleNamespace(map=slam.export_map(), true_start_pose=np.zeros(3))
+
+    hits = np.linspace(a, b, 400)[:, None, :]  # both robots saw the whole wall
+    out = common_part_split(run(team), run(alone), world, hits, hits)
+    assert out["own_single"] < 0.002 and out["own_team"] < 0.002
+    assert abs(out["rest_team"] - 0.04) < 0.005
+    assert 0.4 < out["rest_share"] < 0.6
+    same = common_part_split(run(alone), run(alone), world, hits, hits)
+    assert same["own_team"] == same["own_single"]

@@ -174,6 +174,16 @@ def run_team_mode(args: argparse.Namespace, world: World, config: SlamConfig,
                 "map_error_m_team": float(np.nanmean([c["team"] for c in common])),
                 "map_error_m_single": float(np.nanmean([c["single"] for c in common])),
                 "runs_better_with_team": int(sum(c["team"] < c["single"] for c in common)),
+                "runs_at_least_as_good_with_team": int(sum(c["team"] <= c["single"]
+                                                           for c in common)),
+                # the part the robot mapped alone (its own evidence) and the rest
+                "own_part_map_error_m_team": float(np.nanmean([c["own_team"] for c in common])),
+                "own_part_map_error_m_single": float(np.nanmean([c["own_single"]
+                                                                 for c in common])),
+                "own_part_runs_at_least_as_good_with_team": int(sum(
+                    c["own_team"] <= c["own_single"] for c in common)),
+                "rest_map_error_m_team": float(np.nanmean([c["rest_team"] for c in common])),
+                "rest_share_team": float(np.nanmean([c["rest_share"] for c in common])),
                 "coverage_team": float(np.nanmean([c["coverage_team"] for c in common])),
                 "coverage_single": float(np.nanmean([c["coverage_single"] for c in common])),
                 "runs": len(common),
@@ -318,9 +328,14 @@ def format_team(summary: dict) -> str:
             lines.append(
                 f"{rid}: on the boundary {rid} and {c['peer']} both saw: map error alone "
                 f"{c['map_error_m_single']:.3f} m, with the exchange {c['map_error_m_team']:.3f} m "
-                f"(lower in {c['runs_better_with_team']}/{c['runs']} runs); coverage alone "
+                f"(lower in {c['runs_better_with_team']}/{c['runs']} runs, at most alone's in "
+                f"{c['runs_at_least_as_good_with_team']}); coverage alone "
                 f"{c['coverage_single'] * 100:.0f}%, with the exchange {c['coverage_team'] * 100:.0f}%"
-                f" (paper Figs. 7-8)")
+                f" (paper Figs. 7-8); where {rid} alone mapped it: "
+                f"{c['own_part_map_error_m_single']:.3f} -> {c['own_part_map_error_m_team']:.3f} m "
+                f"(at most alone's in {c['own_part_runs_at_least_as_good_with_team']}/"
+                f"{c['runs']}), the rest {c['rest_map_error_m_team']:.3f} m "
+                f"({c['rest_share_team'] * 100:.0f}% of the team map's points there)")
     return "\n".join(lines)
 
 

@@ -237,7 +237,8 @@ def integrate_map_delta(slam: PolySlam, delta: MapDelta, transform: FrameTransfo
                         new_max_std_m: float = math.inf,
                         receiver_id: str | None = None, angle_rows: bool = False,
                         new_below_own: str | None = None,
-                        new_verified_m: float | None = None) -> IntegrationReport:
+                        new_verified_m: float | None = None,
+                        own_fixed: bool = False) -> IntegrationReport:
     """Fold a teammate's MapDelta into ``slam``'s map (in place), by covariance.
 
     Every received polynomial is converted and refitted *before* the map is touched, so an
@@ -264,6 +265,11 @@ def integrate_map_delta(slam: PolySlam, delta: MapDelta, transform: FrameTransfo
         overlap fusion; the paper's "append"), for comparison.
     receiver_id : this robot's id: its own landmarks, forwarded back to it by a teammate,
         are then recognised as already held.
+    own_fixed : the overlaps update only the transform (a Schmidt "consider" update,
+        :func:`slam_core.team.fusion.fuse`): our pose, our landmarks and their covariance
+        stay bit for bit as they were; the new curves still get the transform's posterior.
+        Off by default: over 100 `paper-ideal` runs it changed neither the share of runs
+        with team nu <= alone nor nu on the part we mapped ourselves (docs/team-link.md).
     new_max_std_m, new_below_own, new_verified_m : which new curves are inserted (default:
         all; the others are counted in the report).  ``new_max_std_m``: only those whose
         c0 standard deviation after the fused overlaps (transform included) is below it;
@@ -279,7 +285,8 @@ def integrate_map_delta(slam: PolySlam, delta: MapDelta, transform: FrameTransfo
                            align=align, trim_covered=trim_covered, cover_m=cover_m,
                            overlap_min_m=overlap_min_m, new_max_std_m=new_max_std_m,
                            receiver_id=receiver_id, angle_rows=angle_rows,
-                           new_below_own=new_below_own, new_verified_m=new_verified_m)
+                           new_below_own=new_below_own, new_verified_m=new_verified_m,
+                           own_fixed=own_fixed)
     while job.step():
         pass
     return job.apply(slam)
@@ -343,7 +350,8 @@ class DeltaIntegration:
                  overlap_min_m: float = 0.1, new_max_std_m: float = math.inf,
                  receiver_id: str | None = None, angle_rows: bool = False,
                  new_below_own: str | None = None,
-                 new_verified_m: float | None = None, max_overlaps: int = 128) -> None:
+                 new_verified_m: float | None = None, max_overlaps: int = 128,
+                 own_fixed: bool = False) -> None:
         if new_below_own not in (None, "median", "pose"):
             raise ValueError(f"new_below_own must be None, 'median' or 'pose', "
                              f"got {new_below_own!r}")
@@ -356,6 +364,7 @@ class DeltaIntegration:
         self.cover_m, self.overlap_min_m = cover_m, overlap_min_m
         self.new_max_std_m, self.receiver_id = new_max_std_m, receiver_id
         self.max_overlaps = max_overlaps
+        self.own_fixed = own_fixed
         # Sigma of T_l0,j0 without j's own pose, which enters as correlation via jac_pose_j
         self.rest_cov = (transform.jac_pose_l @ cov_l @ transform.jac_pose_l.T
                          + transform.jac_detection @ detection_cov @ transform.jac_detection.T)
@@ -478,7 +487,7 @@ class DeltaIntegration:
         report.fitted = len(overlaps) + len(new)
         t_a = np.array(self.linearised.pose, float)
         result = fuse(slam, self.transform, self.rest_cov, t_a, overlaps, new,
-                      self._new_limit_m(slam))
+                      self._new_limit_m(slam), own_fixed=self.own_fixed)
         report.merged, report.gated = result.fused, result.gated
         report.created, report.map_full = result.created, result.map_full
         report.withheld = result.withheld

@@ -28,6 +28,11 @@ detection, independent of ``X`` before the first exchange between the two.  Then
   with the other new landmarks comes from ``t``'s posterior, its variance is the full
   transform uncertainty plus the sender's own.
 
+With ``own_fixed`` the overlap rows update ``t`` alone (Schmidt-Kalman: the gain on ``X``
+is zero, ``t``'s covariance and cross-covariance follow that gain exactly), so the
+receiver's own estimate is never moved by a received curve and never made more certain;
+the received curves then only calibrate the transform for the new ones.
+
 Finally ``t`` is marginalised out (its rows and columns dropped).  What is not modelled:
 the sender's c0's are correlated with its pose (not on the wire), and after a first
 exchange later ones between the same robots are correlated (the transform's first-order
@@ -161,12 +166,15 @@ def overlap_offset(slam: PolySlam, slot: int, points_j: np.ndarray, points_l: np
 
 def fuse(slam: PolySlam, transform_prior: FrameTransform, rest_cov: np.ndarray,
          t_a: np.ndarray, overlaps: list[Overlap], new: list[NewCurve],
-         new_max_std_m: float = math.inf) -> FusionResult:
+         new_max_std_m: float = math.inf, own_fixed: bool = False) -> FusionResult:
     """Update ``slam`` with ``overlaps`` and insert ``new`` (module docstring), in place.
 
     ``transform_prior`` is the detection's transform (its pose is the prior mean of t, its
     ``jac_pose_j`` ties t to the receiver's pose); ``t_a`` the linearisation point the
-    overlaps and new curves were computed at.
+    overlaps and new curves were computed at.  ``own_fixed``: the overlaps update t only
+    (a Schmidt "consider" update: the receiver's pose and landmarks are not moved and
+    their covariance is unchanged; t's posterior and its cross-covariance with them are
+    the exact ones for that gain), so a received curve never moves our own estimate.
     """
     ekf = slam.ekf
     n = ekf.dim
@@ -220,8 +228,16 @@ def fuse(slam: PolySlam, transform_prior: FrameTransform, rest_cov: np.ndarray,
             PHt = PZ @ H.T
             K = np.linalg.solve(S, PHt.T).T
             pose_before = Z[:3].copy()
-            Z += K @ y
-            PZ -= K @ PHt.T
+            if own_fixed:
+                # gain zero on X: P_tt -= K_t S K_t^T, P_tX -= K_t (H P)_X, P_XX unchanged
+                K_t = K[n:]
+                Z[n:] += K_t @ y
+                PZ[n:, :n] -= K_t @ PHt[:n].T
+                PZ[:n, n:] = PZ[n:, :n].T
+                PZ[n:, n:] -= K_t @ S @ K_t.T
+            else:
+                Z += K @ y
+                PZ -= K @ PHt.T
             PZ = 0.5 * (PZ + PZ.T)
             result.fused = int(np.count_nonzero(ok[:k]))
             result.fused_tags = [(ov.slot, ov.tag) for ov, kept in zip(overlaps, ok[:k],
@@ -233,8 +249,9 @@ def fuse(slam: PolySlam, transform_prior: FrameTransform, rest_cov: np.ndarray,
     Z[n + 2] = wrap_angle(float(Z[n + 2]))
     result.transform_pose = Z[n:].copy()
     result.transform_cov = PZ[n:, n:].copy()
-    ekf.x[:] = Z[:n]
-    P[:, :] = PZ[:n, :n]
+    if not own_fixed:  # (own_fixed: X and P_XX bit for bit as they were)
+        ekf.x[:] = Z[:n]
+        P[:, :] = PZ[:n, :n]
 
     dt = t_offset()
     # where the old state's entries are as landmarks are added: the odometry calibration,
