@@ -125,3 +125,21 @@ def test_overlapping_received_polynomial_is_fused_not_duplicated():
         pts = slam_j.landmarks.curve_points(slot, slam_j.ekf.x[3 + slot], 20)
         assert np.abs(pts[:, 1] - 1.005).max() < 0.02
     assert covered.all()
+
+
+@pytest.mark.parametrize("length_m, inserted", [(0.18, False), (0.3, True)])
+def test_a_received_piece_shorter_than_the_minimum_is_not_inserted(length_m, inserted):
+    """A teammate's wall over boundary we have not mapped is inserted only when at least
+    new_min_length_m (0.2 m) long; new_min_length_m=0 inserts the short one too."""
+    slam_l = PolySlam()
+    slam_l.insert_line(np.array([0.0, 1.0]), np.array([length_m, 1.0]), 1e-4)
+    entries, _ = map_delta_entries(slam_l, PeerLedger())
+    T = frame_transform(np.zeros(3), np.zeros(3), 1.0, 0.0, math.pi, np.eye(3) * 1e-8,
+                        np.eye(3) * 1e-8, np.diag([1e-8] * 3))
+    for min_length_m, expect in ((0.2, inserted), (0.0, True)):
+        slam_j = PolySlam()
+        report = integrate_map_delta(slam_j, wire.MapDelta("l", 1, 1, entries, ()), T,
+                                     np.eye(3) * 1e-8, np.diag([1e-8] * 3), align=False,
+                                     new_min_length_m=min_length_m)
+        assert (report.created, report.short) == ((1, 0) if expect else (0, 1))
+        assert slam_j.landmarks.count == report.created

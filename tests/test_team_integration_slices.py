@@ -280,9 +280,9 @@ def test_overlaps_beyond_the_cap_are_not_fused_the_most_certain_are():
     fused = []
     real_fuse = exchange.fuse
 
-    def spy(slam, prior, rest_cov, t_a, overlaps, new, limit):
+    def spy(slam, prior, rest_cov, t_a, overlaps, new, limit, **options):
         fused.extend(overlaps)
-        return real_fuse(slam, prior, rest_cov, t_a, overlaps, new, limit)
+        return real_fuse(slam, prior, rest_cov, t_a, overlaps, new, limit, **options)
 
     exchange.fuse = spy
     try:

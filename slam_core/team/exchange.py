@@ -33,7 +33,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from slam_core.geometry import nearest_points, nearest_points_stepwise
-from slam_core.polynomial import PolyFit
+from slam_core.polynomial import PolyFit, sample_curve
 from slam_core.slam import PolySlam
 from slam_core.team.alignment import (
     AlignmentReport,
@@ -47,6 +47,11 @@ from slam_core.team.transform import FrameTransform
 from slam_core.team.wire import MAX_ORIGINS_PER_ENTRY, MapDelta, PolyEntry
 
 REVISION_MODULUS = 1 << 16
+#: A refitted received piece shorter than this is not inserted (measured, 40 `paper-ideal`
+#: runs: the pieces under 0.2 m, a third of them, are corner fragments of the refit, 5-8 cm
+#: off against 4-5 cm for the longer ones, and one of them merged a 6 m wall into a cubic
+#: 0.6 m off; docs/team-link.md).
+NEW_MIN_LENGTH_M = 0.2
 
 
 @dataclass
@@ -123,6 +128,9 @@ class IntegrationReport:
     (directly or forwarded): not fused again."""
     withheld: int = 0
     """New curves not inserted: less certain than ``new_max_std_m``."""
+    short: int = 0
+    """Refitted new pieces not inserted: shorter than ``new_min_length_m`` (corner
+    fragments of the refit, with wild cubics)."""
     map_full: int = 0
     unverified: int = 0
     """New pieces not inserted: their curve does not run along one of ours within
@@ -184,6 +192,11 @@ def uncovered_pieces(chain: np.ndarray, own_points: np.ndarray, cover_m: float =
     return pieces
 
 
+def _arc_length_m(fit: PolyFit, samples: int = 21) -> float:
+    pts = sample_curve(fit.axis, fit.xi_ref, fit.shape, fit.c0, fit.domain, samples)
+    return float(np.hypot(*np.diff(pts, axis=0).T).sum())
+
+
 def _new_curve(entry: PolyEntry, fit: PolyFit, transform: FrameTransform) -> NewCurve:
     """A refitted piece as a :class:`NewCurve`: dc0/dt and the variance from l's c0."""
     ref_j = np.empty(2)
@@ -238,7 +251,8 @@ def integrate_map_delta(slam: PolySlam, delta: MapDelta, transform: FrameTransfo
                         receiver_id: str | None = None, angle_rows: bool = False,
                         new_below_own: str | None = None,
                         new_verified_m: float | None = None,
-                        own_fixed: bool = False) -> IntegrationReport:
+                        own_fixed: bool = False,
+                        new_min_length_m: float = NEW_MIN_LENGTH_M) -> IntegrationReport:
     """Fold a teammate's MapDelta into ``slam``'s map (in place), by covariance.
 
     Every received polynomial is converted and refitted *before* the map is touched, so an
@@ -286,7 +300,7 @@ def integrate_map_delta(slam: PolySlam, delta: MapDelta, transform: FrameTransfo
                            overlap_min_m=overlap_min_m, new_max_std_m=new_max_std_m,
                            receiver_id=receiver_id, angle_rows=angle_rows,
                            new_below_own=new_below_own, new_verified_m=new_verified_m,
-                           own_fixed=own_fixed)
+                           own_fixed=own_fixed, new_min_length_m=new_min_length_m)
     while job.step():
         pass
     return job.apply(slam)
@@ -351,7 +365,8 @@ class DeltaIntegration:
                  receiver_id: str | None = None, angle_rows: bool = False,
                  new_below_own: str | None = None,
                  new_verified_m: float | None = None, max_overlaps: int = 128,
-                 own_fixed: bool = False) -> None:
+                 own_fixed: bool = False, new_min_length_m: float = NEW_MIN_LENGTH_M
+                 ) -> None:
         if new_below_own not in (None, "median", "pose"):
             raise ValueError(f"new_below_own must be None, 'median' or 'pose', "
                              f"got {new_below_own!r}")
@@ -365,6 +380,7 @@ class DeltaIntegration:
         self.new_max_std_m, self.receiver_id = new_max_std_m, receiver_id
         self.max_overlaps = max_overlaps
         self.own_fixed = own_fixed
+        self.new_min_length_m = new_min_length_m
         # Sigma of T_l0,j0 without j's own pose, which enters as correlation via jac_pose_j
         self.rest_cov = (transform.jac_pose_l @ cov_l @ transform.jac_pose_l.T
                          + transform.jac_detection @ detection_cov @ transform.jac_detection.T)
@@ -446,8 +462,11 @@ class DeltaIntegration:
                 fits = yield from fit_polyline_stepwise(piece, degree=cfg.degree,
                                                         noise_std_m=cfg.range_noise_std_m,
                                                         chain_sag_m=self.max_sag_m)
-                self._new += [replace(_new_curve(entry, fit, linearised), tag=pairs)
-                              for fit in fits]
+                for fit in fits:
+                    if _arc_length_m(fit) < self.new_min_length_m:
+                        self.report.short += 1
+                        continue
+                    self._new.append(replace(_new_curve(entry, fit, linearised), tag=pairs))
 
     def apply(self, slam: PolySlam) -> IntegrationReport:
         """Fold the prepared delta into ``slam`` (in place) and return the report."""
