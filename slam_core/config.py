@@ -108,6 +108,10 @@ class SlamConfig:
     covariance allows (its offset from each, y^2 / (H P H^T + R) below this chi^2, 1 dof);
     the most compatible is re-found: the offset updates the pose and that landmark, then the
     curve merges into it (re-association after a long absence, loop closure)."""
+    coincidence_gate_chi2: float = 0.0
+    """choice (issue 14): 0 = the paper (two landmarks a refit made overlap merge, the map
+    moves, the robot does not); > 0: their offset is first an EKF measurement of both c0s
+    (gated by this chi^2, 1 dof), which corrects the pose through their correlations."""
     refind_max_angle_deg: float = 5.0
     """refind: the curves' directions may differ by 3 sigma_theta plus this."""
 
@@ -286,7 +290,7 @@ def validate(cfg: SlamConfig, source: str = "") -> None:
                f"expected a finite number > 0, got {val!r}", source)
     for name in ("merge_min_overlap_m", "merge_gap_m", "wheel_slip_std", "shape_noise_std_m",
                  "slope_uncertainty_scale", "loop_closure_gate_chi2", "align_gate_chi2",
-                 "refind_gate_chi2", "refind_max_angle_deg",
+                 "refind_gate_chi2", "refind_max_angle_deg", "coincidence_gate_chi2",
                  "merge_gate_chi2", "wheel_ratio_prior_std", "wheelbase_prior_std",
                  "wheel_scale_prior_std",
                  "position_noise_std_m", "heading_noise_std_rad", "min_range_m",

@@ -1018,6 +1018,36 @@ class PolySlam:
         self._set_shape(slot, merged)
         rep.merged += 1
 
+    def _coincidence_update(self, keep: int, drop: int, rep: StepReport) -> bool:
+        """Loop closure between two landmarks found to be one boundary (a refit made them
+        overlap): ``v_drop(u) - v_keep(u) = 0`` at the middle u of their common domain is a
+        measurement of the two c0s (variance: both cubics' approximation error,
+        2 shape_noise_std_m^2), gated by ``coincidence_gate_chi2``.  Through the two c0s'
+        correlations with the pose (an old landmark with the pose that mapped it, a new one
+        with the current pose) it corrects the pose, as re-observing an old landmark does
+        in EKF SLAM; the paper's merge alone moves only the map."""
+        cfg, lm, ekf = self.config, self.landmarks, self.ekf
+        if lm.axis[keep] != lm.axis[drop]:
+            return False
+        lo = max(lm.domain[keep, 0], lm.domain[drop, 0])
+        hi = min(lm.domain[keep, 1], lm.domain[drop, 1])
+        u = 0.5 * (lo + hi)
+        v_keep = float(polyval(lm.shape[keep], ekf.x[3 + keep], u - lm.xi_ref[keep]))
+        v_drop = float(polyval(lm.shape[drop], ekf.x[3 + drop], u - lm.xi_ref[drop]))
+        P = ekf.P
+        k, d = 3 + keep, 3 + drop
+        PHt = P[:, d] - P[:, k]
+        S = float(PHt[d] - PHt[k]) + 2.0 * cfg.shape_noise_std_m ** 2
+        innovation = v_keep - v_drop
+        if innovation * innovation > cfg.coincidence_gate_chi2 * S:
+            return False
+        gain = PHt / S
+        ekf.x[:] += gain * innovation
+        ekf.x[2] = math.remainder(float(ekf.x[2]), 2.0 * math.pi)
+        P -= np.outer(gain, PHt)
+        rep.updates += 1
+        return True
+
     def _merge_existing(self, slot: int, rep: StepReport) -> None:
         """After ``slot`` changed shape, merge it with an overlapping landmark if any."""
         lm, ekf = self.landmarks, self.ekf
@@ -1029,6 +1059,8 @@ class PolySlam:
             # keep the better-known landmark's slot, drop the other
             keep, drop = (slot, other) if ekf.P[3 + slot, 3 + slot] <= ekf.P[
                 3 + other, 3 + other] else (other, slot)
+            if self.config.coincidence_gate_chi2 > 0:
+                self._coincidence_update(keep, drop, rep)
             lm.confirmed[keep] |= lm.confirmed[drop]
             lm.support[keep] += lm.support[drop]
             self._merge_into(keep, self.landmark_fit(drop),

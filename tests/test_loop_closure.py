@@ -141,3 +141,35 @@ def test_a_full_map_drops_new_walls_unless_fragments_retire() -> None:
     rep = StepReport(step=200)
     retire._insert(_new_wall(20.0, 0.25), rep)
     assert rep.map_full == 1
+
+
+def _two_copies(gate: float, seed: int) -> tuple[PolySlam, float]:
+    """An old wall x2 = 2 (well known, mapped from an earlier pose) and a copy of it just
+    mapped from the current pose, whose x2 error (drawn from its covariance, 0.15 m) the
+    copy carries; a refit made them overlap.  Returns the filter and its x2 error after
+    the merge."""
+    rng = np.random.default_rng(seed)
+    slam = PolySlam(SlamConfig(coincidence_gate_chi2=gate,
+                               initial_pose_std=(0.15, 0.15, math.radians(0.1))))
+    slam.insert_line((0.0, 2.0), (6.0, 2.0), c0_var=1e-6)
+    err = rng.normal(0.0, 0.15)
+    slam.ekf.pose[:] = (2.0, 1.4 + err, 0.0)
+    u = np.linspace(1.5, 3.5, 12)
+    fit = fit_polynomial(np.stack([u, 2.0 + err + rng.normal(0.0, 0.02, 12)], 1),
+                         np.ones(12), 3, noise_std_m=0.02)
+    slot = slam.ekf.add_landmark(fit.c0, slam._c0_pose_jacobian(fit), max(fit.c0_var, 4e-4))
+    slam.landmarks.append(fit.axis, fit.xi_ref, fit.shape, fit.domain, 0)
+    slam._merge_existing(slot, StepReport(step=0))
+    return slam, float(slam.ekf.pose[1] - 1.4)
+
+
+def test_two_landmarks_of_one_boundary_merge_and_correct_the_pose() -> None:
+    paper = [_two_copies(0.0, s) for s in range(20)]
+    closed = [_two_copies(9.0, s) for s in range(20)]
+    assert all(s.landmarks.count == 1 for s, _ in paper + closed)
+    err_paper = np.array([abs(e) for _, e in paper])
+    err_closed = np.array([abs(e) for _, e in closed])
+    assert err_paper.mean() > 0.08  # the paper's merge moves only the map
+    assert err_closed.max() < 0.06 and err_closed.mean() < err_paper.mean() / 4
+    # the merged wall stays where the old, well-known one was
+    assert all(abs(s.ekf.x[3] - 2.0) < 0.03 for s, _ in closed)
