@@ -36,8 +36,8 @@ class SlamConfig:
     map_full: str = "drop"
     """choice (issue 14): a polynomial extracted while every slot is taken is ``drop``ped
     (lost and counted in map_full, as in the paper's fixed state), or ``retire``: the
-    shortest landmark no range has supported for ``retire_after_steps`` steps, if shorter
-    than the new one, is marginalised out of the state and the new one takes its slot."""
+    shortest landmark no range has supported for ``retire_after_steps`` steps is
+    marginalised out of the state and the new one takes its slot (none idle: dropped)."""
     retire_after_steps: int = 50
     degree: int = 3
     """m: polynomial degree."""

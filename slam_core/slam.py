@@ -754,9 +754,10 @@ class PolySlam:
 
     def _retire_for(self, fit: PolyFit, rep: StepReport) -> bool:
         """``map_full = "retire"``: free a slot for ``fit`` by marginalising the shortest
-        landmark that no range has supported for ``retire_after_steps`` steps, when it is
-        shorter than ``fit`` (a short fragment, not the wall being mapped now).  Removing a
-        c0 from the state is exact marginalisation: the rest of x and P are unchanged."""
+        landmark that no range has supported (nor created) for ``retire_after_steps`` steps:
+        the map keeps mapping where the robot is, and loses its shortest old fragments
+        first.  Removing a c0 from the state is exact marginalisation: the rest of x and P
+        are unchanged."""
         cfg, lm = self.config, self.landmarks
         if cfg.map_full != "retire":
             return False
@@ -768,8 +769,6 @@ class PolySlam:
         length = lm.domain[:n, 1] - lm.domain[:n, 0]
         length = np.where(idle, length, np.inf)
         slot = int(np.argmin(length))
-        if length[slot] >= fit.domain[1] - fit.domain[0]:
-            return False
         lid = int(lm.ids[slot])
         self.provenance.pop(lid, None)
         self.received_ids.discard(lid)

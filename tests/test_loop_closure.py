@@ -137,10 +137,14 @@ def test_a_full_map_drops_new_walls_unless_fragments_retire() -> None:
         s_new = moved[int(ids[s_old])]
         assert retire.ekf.P[3 + s_new, 3 + s_new] == before[3 + s_old, 3 + s_old]
     assert retire.ekf.P[:3, :3].tolist() == before[:3, :3].tolist()
-    # a new wall no longer than every idle one finds no slot
+    # the next goes in place of the shortest idle one (the 1 m wall); when every slot is
+    # in use (supported or created within retire_after_steps), a new wall finds none
+    retire._insert(_new_wall(20.0, 0.25), StepReport(step=200))
+    assert ids[1] not in retire.landmarks.ids[:4].tolist()
+    retire.landmarks.last_support_step[:4] = 190
     rep = StepReport(step=200)
-    retire._insert(_new_wall(20.0, 0.25), rep)
-    assert rep.map_full == 1
+    retire._insert(_new_wall(30.0, 0.5), rep)
+    assert (rep.map_full, rep.retired) == (1, 0)
 
 
 def _two_copies(gate: float, seed: int) -> tuple[PolySlam, float]:
