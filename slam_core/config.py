@@ -147,10 +147,11 @@ class SlamConfig:
     """remove a provisional landmark with more free-space contradictions than support (off:
     measured neutral on paper-ideal, a small gain on the honest arena, and it empties the map
     of a robot whose landmarks rarely explain later readings; docs/algorithm-choices.md)."""
-    reject_behind_confirmed: bool = False
+    reject_behind_confirmed: bool = True
     """a reading whose axis ray crosses a confirmed landmark (by more than
-    free_space_margin_m) before it ends is not a new boundary point: walls are opaque, so
-    it is a multipath echo (or the map is wrong there)."""
+    free_space_margin_m) before it ends is not a new boundary point, and a landmark
+    extracted where it could only be seen through a confirmed one is removed: walls are
+    opaque, so they were multipath echoes (docs/algorithm-choices.md)."""
     provisional_max_age_steps: int = 0
     """remove a landmark still provisional this many steps after its creation; 0 keeps it."""
     verify_received: bool = False

@@ -36,6 +36,8 @@ class LandmarkStore:
         #: rays that passed through where this landmark should have stopped them
         self.contradictions = np.zeros(L, np.int64)
         self.last_contradiction_step = np.full(L, -1, np.int64)
+        #: where the robot was when it extracted this landmark (nan: not extracted here)
+        self.seen_from = np.full((L, 2), np.nan)
         self.count = 0
         self.next_id = 1
         #: m .. 2 as a column: the coefficients of p' from b_m .. b_2
@@ -64,6 +66,7 @@ class LandmarkStore:
         self.last_support_step[slot] = -1
         self.contradictions[slot] = 0
         self.last_contradiction_step[slot] = -1
+        self.seen_from[slot] = np.nan
         return slot
 
     def move(self, src: int, dst: int) -> None:
@@ -71,7 +74,7 @@ class LandmarkStore:
         for arr in (self.axis, self.xi_ref, self.shape, self.domain, self.ids, self.revision,
                     self.created_step, self.qbad, self.qbad_count, self.slope_var,
                     self.confirmed, self.support, self.last_support_step,
-                    self.contradictions, self.last_contradiction_step):
+                    self.contradictions, self.last_contradiction_step, self.seen_from):
             arr[dst] = arr[src]
 
     def pop(self, slot: int, moved_from: int) -> None:

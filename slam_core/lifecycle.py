@@ -99,15 +99,19 @@ def record_free_space(store: LandmarkStore, c0: np.ndarray, origins: np.ndarray,
 
 def behind_confirmed(store: LandmarkStore, c0: np.ndarray, origins: np.ndarray,
                      phis: np.ndarray, ranges_m: np.ndarray, margin_m: float,
-                     explained_by: np.ndarray | None = None) -> np.ndarray:
+                     explained_by: np.ndarray | None = None,
+                     not_opaque: np.ndarray | None = None) -> np.ndarray:
     """(k,) bool: the readings whose axis ray crosses a confirmed landmark (other than
-    ``explained_by[i]``, the landmark reading i is matched to, if given) more than
-    ``margin_m`` before the reading ended.  Walls are opaque: such a return did not come
-    straight from where the axis puts it (a multipath echo, or the map is wrong there),
-    so it is no evidence of a boundary at that point."""
+    ``explained_by[i]``, the landmark reading i is matched to, if given, and those marked
+    in ``not_opaque`` (n,)) more than ``margin_m`` before the reading ended.  Walls are
+    opaque: such a return did not come straight from where the axis puts it (a multipath
+    echo, or the map is wrong there), so it is no evidence of a boundary at that point."""
     behind = np.zeros(len(ranges_m), bool)
-    confirmed = store.confirmed[: store.count].nonzero()[0]
-    for q, ri in _ray_crossings(store, c0, confirmed, origins, phis, ranges_m, margin_m):
+    opaque = store.confirmed[: store.count].copy()
+    if not_opaque is not None:
+        opaque &= ~not_opaque
+    for q, ri in _ray_crossings(store, c0, opaque.nonzero()[0], origins, phis, ranges_m,
+                                margin_m):
         if explained_by is None or explained_by[ri] != q:
             behind[ri] = True
     return behind

@@ -113,9 +113,6 @@ class PolySlam:
         self.received_ids: set[int] = set()
         self.consistency = NisMonitor(cfg.nis_window_steps)
         self._pending_merges: list[int] = []
-        #: landmark id -> where the robot was when it was extracted (reject_behind_confirmed;
-        #: not in snapshots: a restored filter does not test its earlier landmarks)
-        self._viewpoints: dict[int, np.ndarray] = {}
         self._sensor_xy = np.array([p[:2] for p in cfg.sensor_poses])
         self._sensor_beta = np.array([p[2] for p in cfg.sensor_poses])
         self._quant_var = cfg.metres_per_count**2 / 6.0
@@ -225,7 +222,8 @@ class PolySlam:
             # landmarks are named by id here: a merge below may move slots around
             best_ids = lm.ids[best] if n else np.zeros(len(best), np.int64)
             behind = (lifecycle.behind_confirmed(lm, ekf.c0, origins, phis, z[idx],
-                                                 cfg.free_space_margin_m)
+                                                 cfg.free_space_margin_m,
+                                                 not_opaque=self._doubted_received())
                       if cfg.reject_behind_confirmed and lm.count else None)
             for j, (p, r) in enumerate(zip(pts, idx, strict=True)):
                 if eps[r] <= sigma:
@@ -443,7 +441,8 @@ class PolySlam:
         b = beam[r]
         behind = lifecycle.behind_confirmed(self.landmarks, self.ekf.c0, origins[b], phis[b],
                                             z[b], self.config.free_space_margin_m,
-                                            explained_by=slot[r])
+                                            explained_by=slot[r],
+                                            not_opaque=self._doubted_received())
         if not behind.any():
             return rows
         rep.behind_wall += int(np.count_nonzero(behind))
@@ -452,24 +451,23 @@ class PolySlam:
 
     def _remove_seen_through_walls(self, rep: StepReport) -> None:
         """Remove each landmark that could only have been seen through a confirmed one: from
-        where it was extracted, the lines of sight to most of its curve cross a confirmed
-        landmark.  Walls are opaque, so its readings were multipath echoes (a wall mapped
-        later shows it: the phantom was extracted before the wall it hides behind)."""
+        where it was extracted (``seen_from``), the lines of sight to most of its curve
+        cross a confirmed landmark (a teammate's counts once our own readings supported it).
+        Walls are opaque, so its readings were multipath echoes (a wall mapped later shows
+        it: the phantom was extracted before the wall it hides behind)."""
         lm, ekf = self.landmarks, self.ekf
-        for lid in list(self._viewpoints):
+        n = lm.count
+        for lid in lm.ids[:n][np.isfinite(lm.seen_from[:n, 0])].tolist():
             slot = self._slot_of(lid)
             if slot is None:
-                del self._viewpoints[lid]
                 continue
-            pts = lm.curve_points(slot, ekf.x[3 + slot], 5)[1:4]
-            d = pts - self._viewpoints[lid]
-            dist = np.hypot(d[:, 0], d[:, 1])
+            eye = lm.seen_from[slot]
+            d = lm.curve_points(slot, ekf.x[3 + slot], 5)[1:4] - eye
             behind = lifecycle.behind_confirmed(
-                lm, ekf.c0, np.repeat(self._viewpoints[lid][None], 3, 0),
-                np.arctan2(d[:, 1], d[:, 0]), dist, self.config.free_space_margin_m,
-                explained_by=np.full(3, slot))
+                lm, ekf.c0, np.repeat(eye[None], 3, 0), np.arctan2(d[:, 1], d[:, 0]),
+                np.hypot(d[:, 0], d[:, 1]), self.config.free_space_margin_m,
+                explained_by=np.full(3, slot), not_opaque=self._doubted_received())
             if np.count_nonzero(behind) >= 2:
-                del self._viewpoints[lid]
                 self.provenance.pop(lid, None)
                 self.received_ids.discard(lid)
                 lm.pop(slot, ekf.remove_landmark(slot))
@@ -748,8 +746,7 @@ class PolySlam:
         self.landmarks.append(fit.axis, fit.xi_ref, fit.shape, fit.domain, self.step_count)
         self.landmarks.slope_var[slot] = self._slope_variance(fit)
         assert slot == self.landmarks.count - 1
-        if self.config.reject_behind_confirmed:
-            self._viewpoints[int(self.landmarks.ids[slot])] = self.ekf.pose[:2].copy()
+        self.landmarks.seen_from[slot] = self.ekf.pose[:2]
         rep.created += 1
 
     def _retire_for(self, fit: PolyFit, rep: StepReport) -> bool:

@@ -159,6 +159,7 @@ def slam_to_plain(slam: PolySlam) -> dict[str, np.ndarray]:
         "lm.qbad": lm.qbad[:n].copy(),
         "lm.qbad_count": lm.qbad_count[:n].copy(),
         "lm.confirmed": lm.confirmed[:n].astype(np.int8),
+        "lm.seen_from": lm.seen_from[:n].copy(),
         "lm.support": lm.support[:n].copy(),
         "lm.last_support_step": lm.last_support_step[:n].copy(),
         "lm.contradictions": lm.contradictions[:n].copy(),
@@ -265,6 +266,7 @@ def _expected_layout(config: SlamConfig, n: int) -> dict[str, tuple[str, tuple[i
         "lm.xi_ref": (f8, (n,)),
         "lm.shape": (f8, (n, config.degree)),
         "lm.domain": (f8, (n, 2)),
+        "lm.seen_from": (f8, (n, 2)),
         "lm.ids": (i8, (n,)),
         "lm.revision": (i8, (n,)),
         "lm.created_step": (i8, (n,)),
@@ -322,6 +324,8 @@ def slam_from_plain(plain: Mapping[str, np.ndarray], config: SlamConfig) -> Poly
            f"{n} landmarks exceed max_landmarks = {config.max_landmarks}")
     layout = _expected_layout(config, n)
     plain = _with_lifecycle_defaults(plain, n, config)
+    if "lm.seen_from" not in plain:  # written before landmarks kept where they were seen
+        plain = {**plain, "lm.seen_from": np.full((n, 2), np.nan)}
     missing = sorted(set(layout) - set(plain))
     extra = sorted(set(plain) - set(layout) - set(PROVENANCE_KEYS))
     _check(not missing, missing[0] if missing else "", "missing")
@@ -334,9 +338,11 @@ def slam_from_plain(plain: Mapping[str, np.ndarray], config: SlamConfig) -> Poly
         arrays[key] = arr
     for key in ("ekf.x", "ekf.P", "lm.xi_ref", "lm.shape", "lm.domain", "lm.qbad", "cl.points"):
         _check(bool(np.all(np.isfinite(arrays[key]))), key, "non-finite values")
-    for key in ("ekf.x", "lm.xi_ref", "lm.domain", "lm.qbad", "cl.points"):
+    _check(not bool(np.any(np.isinf(arrays["lm.seen_from"]))), "lm.seen_from",
+           "infinite values (nan marks a landmark not extracted here)")
+    for key in ("ekf.x", "lm.xi_ref", "lm.domain", "lm.qbad", "cl.points", "lm.seen_from"):
         coords = arrays[key][..., :2] if key in ("lm.qbad", "cl.points") else arrays[key]
-        worst = float(np.max(np.abs(coords), initial=0.0))  # (x1, x2, weight) points
+        worst = float(np.nanmax(np.abs(coords), initial=0.0))  # (x1, x2, weight) points
         _check(worst <= MAX_COORDINATE_M, key,
                f"value {worst:.6g} beyond {MAX_COORDINATE_M:g} m (not a robot's map)")
     _check(abs(float(arrays["ekf.x"][2])) <= np.pi + 1e-9, "ekf.x",
@@ -384,7 +390,7 @@ def slam_from_plain(plain: Mapping[str, np.ndarray], config: SlamConfig) -> Poly
     lm.count = n
     lm.next_id = next_id
     for name in ("axis", "xi_ref", "shape", "domain", "ids", "revision", "created_step", "qbad",
-                 "qbad_count") + LIFECYCLE_KEYS:
+                 "qbad_count", "seen_from") + LIFECYCLE_KEYS:
         getattr(lm, name)[:n] = arrays[f"lm.{name}"]
     cl.points[:] = arrays["cl.points"]
     cl.count[:] = cc

@@ -203,7 +203,7 @@ def test_a_landmark_extracted_through_a_wall_mapped_later_is_removed():
 
 
 def test_without_the_option_a_landmark_behind_a_wall_stays():
-    slam = PolySlam(SlamConfig())
+    slam = PolySlam(replace(SlamConfig(), reject_behind_confirmed=False))
     provisional_wall(slam, x_m=2.5)
     slam.insert_line(np.array([1.5, -1.0]), np.array([1.5, 1.0]))
     no_ranges = np.full(slam.config.n_sensors, np.nan)
@@ -224,3 +224,23 @@ def test_readings_from_behind_a_confirmed_wall_are_flagged_but_not_its_own():
     mine = lifecycle.behind_confirmed(lm, slam.ekf.c0, origins, phis, ranges, 0.1,
                                       explained_by=np.array([wall, -1, -1]))
     assert mine.tolist() == [False, False, False]
+
+
+def test_where_a_landmark_was_seen_from_survives_a_snapshot():
+    """A restored filter removes the same phantom as one that never stopped (the daemon
+    resumes from snapshots, and its step log's replay must give the same map)."""
+    cfg = replace(SlamConfig(), reject_behind_confirmed=True)
+    slam = PolySlam(cfg)
+    slam.ekf.pose[:2] = (0.2, -0.1)  # where the robot is when it extracts the far one
+    far = provisional_wall(slam, x_m=2.5)
+    np.testing.assert_array_equal(slam.landmarks.seen_from[far], (0.2, -0.1))
+    plain = snapshot.slam_to_plain(slam)
+    back = snapshot.slam_from_plain(plain, cfg)
+    np.testing.assert_array_equal(back.landmarks.seen_from[far], (0.2, -0.1))
+    no_ranges = np.full(cfg.n_sensors, np.nan)
+    for filt in (slam, back):
+        filt.insert_line(np.array([1.5, -1.0]), np.array([1.5, 1.0]))
+        assert sum(filt.step(0.0, 0.0, no_ranges).removed for _ in range(10)) == 1
+    # a snapshot from before seen_from existed loads with it unknown (nan): never tested
+    old = {k: v for k, v in plain.items() if k != "lm.seen_from"}
+    assert np.isnan(snapshot.slam_from_plain(old, cfg).landmarks.seen_from[far]).all()

@@ -10,7 +10,7 @@ from mock_hw.world import load_world
 @pytest.fixture(scope="module")
 def jobs():
     world = load_world("paper-ideal")
-    return [run_team_job((world, seed, None)) for seed in range(3)]
+    return [run_team_job((world, seed, None)) for seed in range(6)]
 
 
 def test_r2_and_r3_meet_once_and_r1_never(jobs):
@@ -36,7 +36,12 @@ def test_exchange_grows_the_map_without_ruining_it(jobs):
         team_cov = np.mean([j.team.runs[rid].coverage for j in jobs])
         alone_cov = np.mean([j.single[rid].coverage for j in jobs])
         assert team_cov > alone_cov + 0.05, rid
-        assert np.mean([j.team.runs[rid].map_error_m for j in jobs]) < 0.05, rid
+        # a teammate's curves carry its map error and the rendezvous transform's: the team
+        # map is worse than the map alone (100 runs: 0.028 -> 0.039 m for r2), but not
+        # ruined.  Over 6 seeds the mean of either has a standard error of ~0.008 m.
+        team_nu = np.mean([j.team.runs[rid].map_error_m for j in jobs])
+        alone_nu = np.mean([j.single[rid].map_error_m for j in jobs])
+        assert team_nu < 2.0 * alone_nu, (rid, team_nu, alone_nu)
     # r1 meets no one: its team run is its single run
     for job in jobs:
         np.testing.assert_array_equal(job.team.runs["r1"].est_poses,
