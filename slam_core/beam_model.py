@@ -149,6 +149,8 @@ def first_echo(axis: int, xi_ref: float, coeffs: list[float], c0: float, lo: flo
     if samples is None:
         samples = CurveSamples(coeffs, xi_ref, c0, lo, hi)
     us, vs = samples.us, samples.vs
+    if not _reaches_cone(samples, ou, ov, du, dv, cos_half):
+        return None
 
     # --- nearest curve point over the domain: samples, then Newton on the stationarity
     # condition f(u) = (u - ou) + (p(u) - ov) p'(u) = 0 inside the bracketing samples
@@ -233,6 +235,31 @@ def first_echo(axis: int, xi_ref: float, coeffs: list[float], c0: float, lo: flo
         else:
             best = (t, dt_dov, dt_dou, dt_dphi, -1.0 / g, EDGE)
     return best
+
+
+def _reaches_cone(samples: CurveSamples, ou: float, ov: float, du: float, dv: float,
+                  cos_half: float) -> bool:
+    """Whether one of the samples' discs meets the closed beam cone (apex ``o``, axis ``d``,
+    half-angle with cosine ``cos_half``).  Every point :func:`first_echo` can answer with
+    lies on the curve inside the cone (or, a refined cone-edge crossing, on its boundary),
+    and every curve point lies in a disc: when none meets the cone there is no echo.  A disc
+    seen at distance ``dist`` covers the directions within ``rho = asin(rad / dist)`` of its
+    centre's, at ``theta`` from the axis: it meets the cone when the centre is within its
+    radius of the apex, ``theta <= rho``, or ``cos(theta - rho) >= cos_half`` (with slack
+    for rounding)."""
+    cos_lim = cos_half - 1e-9
+    for cu, cv, rad in zip(samples.cu, samples.cv, samples.rad, strict=True):
+        eu, ev = cu - ou, cv - ov
+        dist = math.hypot(eu, ev)
+        if dist <= rad * (1.0 + 1e-9) + 1e-12:
+            return True
+        cos_t = (eu * du + ev * dv) / dist
+        sin_r = rad / dist
+        cos_r = math.sqrt(1.0 - sin_r * sin_r)
+        if cos_t >= cos_r - 1e-12 or \
+                cos_t * cos_r + abs(eu * dv - ev * du) / dist * sin_r >= cos_lim:
+            return True
+    return False
 
 
 def _ray_cross(coeffs: list[float], xi_ref: float, c0: float, samples: CurveSamples,

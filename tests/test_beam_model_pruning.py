@@ -1,15 +1,23 @@
 """The beam model's shortcuts (slam_core/beam_model.py) change nothing: a landmark's curve
-samples shared between beams, and crossings of a cone edge not refined when their
-interval's disc shows they cannot be the answer, give exactly the first echo of the full
-computation.  Property tests against the unpruned path (discs of infinite radius prune
-nothing) on random cubics, sensors and beams."""
+samples shared between beams, no first echo at all when none of its discs meets the beam
+cone, and crossings of a cone edge not refined when their interval's disc shows they cannot
+be the answer, give exactly the first echo of the full computation.  Property tests
+against the unpruned path (discs of infinite radius prune nothing) on random cubics,
+sensors and beams."""
 
 import math
 
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from slam_core.beam_model import _SAMPLES, CurveSamples, CurveShape, _eval, first_echo
+from slam_core.beam_model import (
+    _SAMPLES,
+    CurveSamples,
+    CurveShape,
+    _eval,
+    _reaches_cone,
+    first_echo,
+)
 
 coef = st.floats(-2.0, 2.0, allow_nan=False, allow_infinity=False)
 coord = st.floats(-4.0, 4.0, allow_nan=False, allow_infinity=False)
@@ -94,3 +102,17 @@ def _args(slam, slot: int, sensor: int) -> tuple:
     return (int(lm.axis[slot]), float(lm.xi_ref[slot]), lm.shape[slot].tolist(),
             float(slam.ekf.x[3 + slot]), lo, hi, o1, o2, phi, math.cos(half), half,
             math.cos(spec), slam.config.corner_ends)
+
+
+def test_a_disc_wider_than_its_angle_off_the_axis_meets_the_cone():
+    """A disc seen under a larger angle than the cone's (radius 1 at 1.2 m, 40 deg off the
+    axis, beam +-5 deg) holds part of the axis: it meets the cone; 70 deg off it does not."""
+    from types import SimpleNamespace
+
+    def disc_at(deg: float) -> SimpleNamespace:
+        a = math.radians(deg)
+        return SimpleNamespace(cu=[1.2 * math.cos(a)], cv=[1.2 * math.sin(a)], rad=[1.0])
+
+    cos_half = math.cos(math.radians(5.0))
+    assert _reaches_cone(disc_at(40.0), 0.0, 0.0, 1.0, 0.0, cos_half)
+    assert not _reaches_cone(disc_at(70.0), 0.0, 0.0, 1.0, 0.0, cos_half)
