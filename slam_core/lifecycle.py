@@ -49,19 +49,23 @@ def record_support(store: LandmarkStore, slots: np.ndarray, step: int,
 
 def _ray_crossings(store: LandmarkStore, c0: np.ndarray, slots: np.ndarray,
                    origins: np.ndarray, phis: np.ndarray, ranges_m: np.ndarray,
-                   margin_m: float) -> list[tuple[int, int]]:
-    """The (slot, ray) pairs, slots among ``slots``, where the ray crosses the landmark
-    more than ``margin_m`` before its reading ended."""
+                   margin_m: float, skip: np.ndarray | None = None,
+                   boxes: np.ndarray | None = None) -> list[tuple[int, int]]:
+    """The (slot, ray) pairs, slots among ``slots`` (and not ``skip[ray]``), where the ray
+    crosses the landmark more than ``margin_m`` before its reading ended.  ``boxes``: the
+    store's bounding boxes at ``c0`` when the caller has them."""
     if not len(slots) or not len(ranges_m):
         return []
     ends = origins + np.maximum(ranges_m - margin_m, 0.0)[:, None] * np.stack(
         [np.cos(phis), np.sin(phis)], 1)
     seg_lo, seg_hi = np.minimum(origins, ends), np.maximum(origins, ends)  # (k, 2)
-    box = store.bounding_boxes(c0)[slots]                                    # (p, 4)
+    box = (store.bounding_boxes(c0) if boxes is None else boxes)[slots]      # (p, 4)
     # cheap prefilter: only (landmark, ray) pairs whose boxes overlap are solved
     near = ((box[:, None, 0] <= seg_hi[None, :, 0]) & (box[:, None, 2] >= seg_lo[None, :, 0])
             & (box[:, None, 1] <= seg_hi[None, :, 1]) & (box[:, None, 3] >= seg_lo[None, :, 1]))
     near &= (ranges_m > margin_m)[None, :]
+    if skip is not None:
+        near &= slots[:, None] != skip[None, :]
     crossings = []
     for pi, ri in zip(*near.nonzero(), strict=True):
         q = int(slots[pi])
@@ -100,7 +104,8 @@ def record_free_space(store: LandmarkStore, c0: np.ndarray, origins: np.ndarray,
 def behind_confirmed(store: LandmarkStore, c0: np.ndarray, origins: np.ndarray,
                      phis: np.ndarray, ranges_m: np.ndarray, margin_m: float,
                      explained_by: np.ndarray | None = None,
-                     not_opaque: np.ndarray | None = None) -> np.ndarray:
+                     not_opaque: np.ndarray | None = None,
+                     boxes: np.ndarray | None = None) -> np.ndarray:
     """(k,) bool: the readings whose axis ray crosses a confirmed landmark (other than
     ``explained_by[i]``, the landmark reading i is matched to, if given, and those marked
     in ``not_opaque`` (n,)) more than ``margin_m`` before the reading ended.  Walls are
@@ -110,10 +115,9 @@ def behind_confirmed(store: LandmarkStore, c0: np.ndarray, origins: np.ndarray,
     opaque = store.confirmed[: store.count].copy()
     if not_opaque is not None:
         opaque &= ~not_opaque
-    for q, ri in _ray_crossings(store, c0, opaque.nonzero()[0], origins, phis, ranges_m,
-                                margin_m):
-        if explained_by is None or explained_by[ri] != q:
-            behind[ri] = True
+    for _, ri in _ray_crossings(store, c0, opaque.nonzero()[0], origins, phis, ranges_m,
+                                margin_m, skip=explained_by, boxes=boxes):
+        behind[ri] = True
     return behind
 
 

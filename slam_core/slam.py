@@ -413,7 +413,7 @@ class PolySlam:
                     consumed[b] = True
                     rows.append(i)
             if rows and cfg.reject_behind_confirmed:
-                rows = self._drop_occluded(rows, beam, slot, origins, phis, z, rep)
+                rows = self._drop_occluded(rows, beam, slot, origins, phis, z, box, rep)
             if rows:
                 r = np.array(rows)
                 b = beam[r]
@@ -433,7 +433,7 @@ class PolySlam:
 
     def _drop_occluded(self, rows: list[int], beam: np.ndarray, slot: np.ndarray,
                        origins: np.ndarray, phis: np.ndarray, z: np.ndarray,
-                       rep: StepReport) -> list[int]:
+                       box: np.ndarray, rep: StepReport) -> list[int]:
         """The rows (candidate i: reading ``beam[i]`` on landmark ``slot[i]``) whose reading
         does not come from behind another confirmed landmark; the others count against
         their landmark (lifecycle.record_occluded)."""
@@ -442,7 +442,7 @@ class PolySlam:
         behind = lifecycle.behind_confirmed(self.landmarks, self.ekf.c0, origins[b], phis[b],
                                             z[b], self.config.free_space_margin_m,
                                             explained_by=slot[r],
-                                            not_opaque=self._doubted_received())
+                                            not_opaque=self._doubted_received(), boxes=box)
         if not behind.any():
             return rows
         rep.behind_wall += int(np.count_nonzero(behind))
