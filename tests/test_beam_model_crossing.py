@@ -4,7 +4,7 @@ is the same within the root finder's tolerance, on random cubics, sensors and be
 
 import math
 
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from slam_core import beam_model
@@ -48,6 +48,11 @@ def test_first_echo_equals_the_one_with_exact_crossings(curve, sensor):
     hi = lo + width
     xi_ref = lo + shift * width
     o1, o2, phi, half, spec, corner_ends = sensor
+    # a sensor on the surface itself (no robot's) has its echo at t ~ 0 and either root
+    # finder may round that crossing to either side: not a case the property is about
+    u_o, v_o = (o1, o2) if axis == 0 else (o2, o1)
+    assume(not lo <= u_o <= hi
+           or abs(beam_model._eval(coeffs, u_o - xi_ref)[0] + c0 - v_o) > 1e-6)
     args = (axis, xi_ref, coeffs, c0, lo, hi, o1, o2, phi, math.cos(half), half,
             math.cos(spec), corner_ends, CurveSamples(coeffs, xi_ref, c0, lo, hi))
     fast = first_echo(*args)
