@@ -160,6 +160,7 @@ def slam_to_plain(slam: PolySlam) -> dict[str, np.ndarray]:
         "lm.qbad_count": lm.qbad_count[:n].copy(),
         "lm.confirmed": lm.confirmed[:n].astype(np.int8),
         "lm.seen_from": lm.seen_from[:n].copy(),
+        "lm.slope_var": lm.slope_var[:n].copy(),
         "lm.support": lm.support[:n].copy(),
         "lm.last_support_step": lm.last_support_step[:n].copy(),
         "lm.contradictions": lm.contradictions[:n].copy(),
@@ -267,6 +268,7 @@ def _expected_layout(config: SlamConfig, n: int) -> dict[str, tuple[str, tuple[i
         "lm.shape": (f8, (n, config.degree)),
         "lm.domain": (f8, (n, 2)),
         "lm.seen_from": (f8, (n, 2)),
+        "lm.slope_var": (f8, (n,)),
         "lm.ids": (i8, (n,)),
         "lm.revision": (i8, (n,)),
         "lm.created_step": (i8, (n,)),
@@ -326,6 +328,8 @@ def slam_from_plain(plain: Mapping[str, np.ndarray], config: SlamConfig) -> Poly
     plain = _with_lifecycle_defaults(plain, n, config)
     if "lm.seen_from" not in plain:  # written before landmarks kept where they were seen
         plain = {**plain, "lm.seen_from": np.full((n, 2), np.nan)}
+    if "lm.slope_var" not in plain:  # written before snapshots kept the slopes' variance
+        plain = {**plain, "lm.slope_var": np.zeros(n)}
     missing = sorted(set(layout) - set(plain))
     extra = sorted(set(plain) - set(layout) - set(PROVENANCE_KEYS))
     _check(not missing, missing[0] if missing else "", "missing")
@@ -362,6 +366,9 @@ def slam_from_plain(plain: Mapping[str, np.ndarray], config: SlamConfig) -> Poly
         _check(bool(np.all(np.isin(arrays[key], (0, 1)))), key, "values other than 0, 1")
     _check(bool(np.all(arrays["lm.domain"][:, 0] <= arrays["lm.domain"][:, 1])), "lm.domain",
            "start after end")
+    sv = arrays["lm.slope_var"]
+    _check(bool(np.all(np.isfinite(sv) & (sv >= 0.0))), "lm.slope_var",
+           "negative or non-finite variances")
     qc = arrays["lm.qbad_count"]
     _check(bool(np.all((qc >= 0) & (qc <= config.eps_bad + 1))), "lm.qbad_count", "out of range")
     cc = arrays["cl.count"]
@@ -390,7 +397,7 @@ def slam_from_plain(plain: Mapping[str, np.ndarray], config: SlamConfig) -> Poly
     lm.count = n
     lm.next_id = next_id
     for name in ("axis", "xi_ref", "shape", "domain", "ids", "revision", "created_step", "qbad",
-                 "qbad_count", "seen_from") + LIFECYCLE_KEYS:
+                 "qbad_count", "seen_from", "slope_var") + LIFECYCLE_KEYS:
         getattr(lm, name)[:n] = arrays[f"lm.{name}"]
     cl.points[:] = arrays["cl.points"]
     cl.count[:] = cc

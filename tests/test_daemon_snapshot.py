@@ -359,3 +359,16 @@ def test_a_receiver_restarted_without_provenance_would_fuse_it_twice(tmp_path):
     r1 = _restart(tmp_path, r1, strip_provenance=True)
     report, _ = _send(r3, "r3", r1, "r1", PeerLedger())
     assert report.merged >= 1 and report.already_held == 0
+
+
+def test_the_slopes_variance_survives_a_snapshot():
+    """With slope_uncertainty_scale > 0 the slopes' variance is in every range row's R:
+    a resumed filter must have it (older snapshots, without it, load with 0)."""
+    cfg = SlamConfig(slope_uncertainty_scale=3.0)
+    slam = PolySlam(cfg)
+    slot = slam.insert_line(np.array([0.0, 1.0]), np.array([2.0, 1.2]))
+    slam.landmarks.slope_var[slot] = 2.5e-4
+    plain = snapshot.slam_to_plain(slam)
+    assert snapshot.slam_from_plain(plain, cfg).landmarks.slope_var[slot] == 2.5e-4
+    old = {k: v for k, v in plain.items() if k != "lm.slope_var"}
+    assert snapshot.slam_from_plain(old, cfg).landmarks.slope_var[slot] == 0.0
