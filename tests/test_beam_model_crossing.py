@@ -4,19 +4,11 @@ is the same within the root finder's tolerance, on random cubics, sensors and be
 
 import math
 
+from beam_strategies import curves, sensors
 from hypothesis import assume, given, settings
-from hypothesis import strategies as st
 
 from slam_core import beam_model
 from slam_core.beam_model import CurveSamples, first_echo
-
-coef = st.floats(-2.0, 2.0, allow_nan=False, allow_infinity=False)
-coord = st.floats(-4.0, 4.0, allow_nan=False, allow_infinity=False)
-curves = st.tuples(st.integers(0, 1), st.lists(coef, min_size=1, max_size=5), coef,
-                   st.floats(-3.0, 3.0), st.floats(0.05, 4.0), st.floats(-1.0, 1.0))
-sensors = st.tuples(coord, coord, st.floats(-math.pi, math.pi),
-                    st.floats(math.radians(1.0), math.radians(40.0)),
-                    st.floats(math.radians(5.0), math.radians(80.0)), st.booleans())
 
 
 def bisection(coeffs, xi_ref, c0, ou, ov, du, dv, a, b, ca, cb):
