@@ -4,7 +4,7 @@ is the same within the root finder's tolerance, on random cubics, sensors and be
 
 import math
 
-from beam_strategies import curves, sensors
+from beam_strategies import curves, first_echo_args, sensors
 from hypothesis import assume, given, settings
 
 from slam_core import beam_model
@@ -36,17 +36,14 @@ def close(x: float, y: float) -> bool:
 @settings(max_examples=600, deadline=None)
 @given(curves, sensors)
 def test_first_echo_equals_the_one_with_exact_crossings(curve, sensor):
-    axis, coeffs, c0, lo, width, shift = curve
-    hi = lo + width
-    xi_ref = lo + shift * width
-    o1, o2, phi, half, spec, corner_ends = sensor
+    args = first_echo_args(curve, sensor)
+    axis, xi_ref, coeffs, c0, lo, hi, o1, o2 = args[:8]
     # a sensor on the surface itself (no robot's) has its echo at t ~ 0 and either root
     # finder may round that crossing to either side: not a case the property is about
     u_o, v_o = (o1, o2) if axis == 0 else (o2, o1)
     assume(not lo <= u_o <= hi
            or abs(beam_model._eval(coeffs, u_o - xi_ref)[0] + c0 - v_o) > 1e-6)
-    args = (axis, xi_ref, coeffs, c0, lo, hi, o1, o2, phi, math.cos(half), half,
-            math.cos(spec), corner_ends, CurveSamples(coeffs, xi_ref, c0, lo, hi))
+    args += (CurveSamples(coeffs, xi_ref, c0, lo, hi),)
     fast = first_echo(*args)
     fast_crossing = beam_model._crossing
     beam_model._crossing = bisection

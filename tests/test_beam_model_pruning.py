@@ -7,7 +7,7 @@ sensors and beams."""
 
 import math
 
-from beam_strategies import curves, sensors
+from beam_strategies import curves, first_echo_args, sensors
 from hypothesis import given, settings
 
 from slam_core.beam_model import (
@@ -30,12 +30,8 @@ def unpruned(samples: CurveSamples) -> CurveSamples:
 @settings(max_examples=400, deadline=None)
 @given(curves, sensors)
 def test_pruned_first_echo_equals_the_full_computation(curve, sensor):
-    axis, coeffs, c0, lo, width, shift = curve
-    hi = lo + width
-    xi_ref = lo + shift * width
-    o1, o2, phi, half, spec, corner_ends = sensor
-    args = (axis, xi_ref, coeffs, c0, lo, hi, o1, o2, phi, math.cos(half), half,
-            math.cos(spec), corner_ends)
+    args = first_echo_args(curve, sensor)
+    _, xi_ref, coeffs, c0, lo, hi = args[:6]
     samples = CurveSamples(coeffs, xi_ref, c0, lo, hi)
     # bit for bit, whether the samples are shared or made inside, pruned or not
     assert first_echo(*args, samples) == first_echo(*args) == \
