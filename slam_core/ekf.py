@@ -174,18 +174,18 @@ class PolyEKF:
         x[:3] = (x1 + ds * c, x2 + ds * s, wrap_angle(th + dth))
         F = self.F
         F[0, 2], F[1, 2] = -ds * s, ds * c
-        # d(ds, dth)/d(a, b, s); the pose rows follow through mid = th + dth / 2
-        d_ds = (0.25 * (1.0 + s_) * diff, 0.0, ds / (1.0 + s_))
-        d_dth = (0.5 * (1.0 + s_) * total / base, -dth / (1.0 + b), dth / (1.0 + s_))
-        F_cal = np.array([[g * c - 0.5 * ds * s * h for g, h in zip(d_ds, d_dth, strict=True)],
-                          [g * s + 0.5 * ds * c * h for g, h in zip(d_ds, d_dth, strict=True)],
-                          d_dth])
+
+        def pose_rows(d_ds: tuple[float, ...], d_dth: tuple[float, ...]) -> np.ndarray:
+            """d(pose)/d(params) from d(ds)/d(params) and d(dth)/d(params), through
+            x1 += ds cos(mid), x2 += ds sin(mid), theta += dth, mid = theta + dth / 2."""
+            g, h = np.array(d_ds), np.array(d_dth)
+            return np.array([g * c - 0.5 * ds * s * h, g * s + 0.5 * ds * c * h, h])
+
+        F_cal = pose_rows((0.25 * (1.0 + s_) * diff, 0.0, ds / (1.0 + s_)),
+                          (0.5 * (1.0 + s_) * total / base, -dth / (1.0 + b), dth / (1.0 + s_)))
         # Q = G_u diag(sigma_l^2, sigma_r^2) G_u^T + W, G_u = d(pose)/d(dl, dr) calibrated
-        d_ds = ((1.0 + s_) * (0.5 - 0.25 * a), (1.0 + s_) * (0.5 + 0.25 * a))
-        d_dth = (-(1.0 + s_) * (1.0 - 0.5 * a) / base, (1.0 + s_) * (1.0 + 0.5 * a) / base)
-        G = np.array([[g * c - 0.5 * ds * s * h for g, h in zip(d_ds, d_dth, strict=True)],
-                      [g * s + 0.5 * ds * c * h for g, h in zip(d_ds, d_dth, strict=True)],
-                      d_dth])
+        G = pose_rows(((1.0 + s_) * (0.5 - 0.25 * a), (1.0 + s_) * (0.5 + 0.25 * a)),
+                      (-(1.0 + s_) * (1.0 - 0.5 * a) / base, (1.0 + s_) * (1.0 + 0.5 * a) / base))
         Q = self.Q
         np.matmul(G * np.array([wheel_std_m[0] ** 2, wheel_std_m[1] ** 2]), G.T, out=Q)
         Q.ravel()[::4] += np.square(additive_std)

@@ -94,11 +94,10 @@ def record_free_space(store: LandmarkStore, c0: np.ndarray, origins: np.ndarray,
     tested = ~store.confirmed[:n] if provisional_too else np.zeros(n, bool)
     if doubted is not None:
         tested |= doubted
-    for q, _ in _ray_crossings(store, c0, tested.nonzero()[0], origins, phis, ranges_m,
-                               margin_m):
-        if store.last_contradiction_step[q] != step:
-            store.contradictions[q] += 1
-            store.last_contradiction_step[q] = step
+    tested &= store.last_contradiction_step[:n] != step  # counted already this step
+    crossed = _ray_crossings(store, c0, tested.nonzero()[0], origins, phis, ranges_m,
+                             margin_m)
+    _count_against(store, [q for q, _ in crossed], step)
 
 
 def behind_confirmed(store: LandmarkStore, c0: np.ndarray, origins: np.ndarray,
@@ -124,7 +123,12 @@ def behind_confirmed(store: LandmarkStore, c0: np.ndarray, origins: np.ndarray,
 def record_occluded(store: LandmarkStore, slots: np.ndarray, step: int) -> None:
     """Count against each of ``slots`` (once per step) a reading it would explain that
     came from behind a confirmed landmark (:func:`behind_confirmed`)."""
-    for q in set(slots.tolist()):
+    _count_against(store, slots.tolist(), step)
+
+
+def _count_against(store: LandmarkStore, slots: list[int], step: int) -> None:
+    """One contradiction for each of ``slots``, once per landmark and step."""
+    for q in set(slots):
         if store.last_contradiction_step[q] != step:
             store.contradictions[q] += 1
             store.last_contradiction_step[q] = step

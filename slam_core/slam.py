@@ -156,8 +156,7 @@ class PolySlam:
         sensors = ((z >= cfg.min_range_m) & (z <= cfg.max_range_m)).nonzero()[0]  # nan: False
         rep.ranges = k = len(sensors)
         if not k:
-            if cfg.reject_behind_confirmed and self.step_count % OCCLUSION_CHECK_EVERY == 0:
-                self._remove_seen_through_walls(rep)
+            self._remove_seen_through_walls(rep)
             self._finish(rep, t1)
             return rep
         z = z[sensors]
@@ -245,13 +244,9 @@ class PolySlam:
         for slot in lifecycle.slots_to_remove(lm, self.step_count, cfg.provisional_max_age_steps,
                                               cfg.remove_contradicted, doubted,
                                               occluded_too=cfg.reject_behind_confirmed):
-            lid = int(lm.ids[slot])
-            self.provenance.pop(lid, None)
-            self.received_ids.discard(lid)
-            lm.pop(slot, ekf.remove_landmark(slot))
+            self._forget(slot)
             rep.removed += 1
-        if cfg.reject_behind_confirmed and self.step_count % OCCLUSION_CHECK_EVERY == 0:
-            self._remove_seen_through_walls(rep)
+        self._remove_seen_through_walls(rep)
         self.clusters.expire(self.step_count, cfg.cluster_max_age_steps)
         self._finish(rep, t2)
         return rep
@@ -450,14 +445,21 @@ class PolySlam:
         return r[~behind].tolist()
 
     def _remove_seen_through_walls(self, rep: StepReport) -> None:
-        """Remove each landmark that could only have been seen through a confirmed one: from
-        where it was extracted (``seen_from``), the lines of sight to most of its curve
-        cross a confirmed landmark (a teammate's counts once our own readings supported it).
-        Walls are opaque, so its readings were multipath echoes (a wall mapped later shows
-        it: the phantom was extracted before the wall it hides behind)."""
+        """With ``reject_behind_confirmed``, every OCCLUSION_CHECK_EVERY steps: remove each
+        landmark that could only have been seen through a confirmed one: from where it was
+        extracted (``seen_from``), the lines of sight to most of its curve cross a confirmed
+        landmark (a teammate's counts once our own readings supported it).  Walls are
+        opaque, so its readings were multipath echoes (a wall mapped later shows it: the
+        phantom was extracted before the wall it hides behind)."""
+        if not self.config.reject_behind_confirmed or self.step_count % OCCLUSION_CHECK_EVERY:
+            return
         lm, ekf = self.landmarks, self.ekf
         n = lm.count
-        for lid in lm.ids[:n][np.isfinite(lm.seen_from[:n, 0])].tolist():
+        tested = lm.ids[:n][np.isfinite(lm.seen_from[:n, 0])].tolist()
+        if not tested:
+            return
+        boxes, doubted = lm.bounding_boxes(ekf.c0), self._doubted_received()
+        for lid in tested:
             slot = self._slot_of(lid)
             if slot is None:
                 continue
@@ -466,12 +468,22 @@ class PolySlam:
             behind = lifecycle.behind_confirmed(
                 lm, ekf.c0, np.repeat(eye[None], 3, 0), np.arctan2(d[:, 1], d[:, 0]),
                 np.hypot(d[:, 0], d[:, 1]), self.config.free_space_margin_m,
-                explained_by=np.full(3, slot), not_opaque=self._doubted_received())
+                explained_by=np.full(3, slot), not_opaque=doubted, boxes=boxes)
             if np.count_nonzero(behind) >= 2:
-                self.provenance.pop(lid, None)
-                self.received_ids.discard(lid)
-                lm.pop(slot, ekf.remove_landmark(slot))
+                self._forget(slot)
                 rep.removed += 1
+                # the last landmark moved into the slot: slot-indexed arrays anew
+                boxes, doubted = lm.bounding_boxes(ekf.c0), self._doubted_received()
+
+    def _forget(self, slot: int) -> None:
+        """Remove landmark ``slot`` from the state and the store, with what is kept of it
+        by id (provenance, received, a pending merge)."""
+        lid = int(self.landmarks.ids[slot])
+        self.provenance.pop(lid, None)
+        self.received_ids.discard(lid)
+        if lid in self._pending_merges:
+            self._pending_merges.remove(lid)
+        self.landmarks.pop(slot, self.ekf.remove_landmark(slot))
 
     def _nearest_landmarks(self, origins: np.ndarray, phis: np.ndarray, z: np.ndarray
                            ) -> tuple[np.ndarray, np.ndarray]:
@@ -765,13 +777,7 @@ class PolySlam:
             return False
         length = lm.domain[:n, 1] - lm.domain[:n, 0]
         length = np.where(idle, length, np.inf)
-        slot = int(np.argmin(length))
-        lid = int(lm.ids[slot])
-        self.provenance.pop(lid, None)
-        self.received_ids.discard(lid)
-        if lid in self._pending_merges:
-            self._pending_merges.remove(lid)
-        lm.pop(slot, self.ekf.remove_landmark(slot))
+        self._forget(int(np.argmin(length)))
         rep.retired += 1
         return True
 
