@@ -8,13 +8,14 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from firmware_bridge.simulation import dead_reckoning
 from mock_hw.world import load_world
 from slam_core.config import SlamConfig
 from slam_core.ekf import PolyEKF
+from slam_core.geometry import wrap_angle
 from slam_core.slam import PolySlam
 from slam_core.snapshot import SnapshotError, slam_from_plain, slam_to_plain
 
@@ -49,6 +50,7 @@ def numeric_jacobian(f, x: np.ndarray, eps: float = 1e-7) -> np.ndarray:
 @settings(max_examples=30, deadline=None)
 @given(seed=st.integers(0, 2**20), n=st.integers(0, 8),
        dl=st.floats(-0.06, 0.06), dr=st.floats(-0.06, 0.06))
+@example(seed=6, n=0, dl=0.03125, dr=-0.03125)  # heading wraps past -pi
 def test_calibrated_predict_is_the_textbook_one(seed, n, dl, dr):
     rng = np.random.default_rng(seed)
     ekf = calibrated_filter(rng, n)
@@ -63,7 +65,11 @@ def test_calibrated_predict_is_the_textbook_one(seed, n, dl, dr):
     G = numeric_jacobian(lambda w: motion(state, w), wheels)
     Q = np.zeros((ekf.dim, ekf.dim))
     Q[:3, :3] = G @ np.diag([1e-6, 4e-6]) @ G.T + np.diag([1e-6, 1e-6, 1e-8])
-    np.testing.assert_allclose(ekf.x[:3], motion(state, wheels), atol=1e-12)
+    expected = motion(state, wheels)
+    np.testing.assert_allclose(ekf.x[:2], expected[:2], atol=1e-12)
+    # the filter keeps the heading in [-pi, pi]; the textbook model does not wrap it
+    assert abs(wrap_angle(ekf.x[2] - expected[2])) < 1e-12
+    assert -math.pi <= ekf.x[2] <= math.pi
     np.testing.assert_allclose(ekf.P, F @ P @ F.T + Q, atol=1e-9)
     np.testing.assert_allclose(ekf.P[3:, 3:], P[3:, 3:], atol=0)
     np.testing.assert_allclose(ekf.x[3:], x[3:], atol=0)
