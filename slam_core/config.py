@@ -214,6 +214,13 @@ class SlamConfig:
     wheels' diameter (slam_core/ekf.py).  The paper's model has only per-step noise,
     under which the error of a constant wheel mismatch (growing with the distance driven)
     looks impossible."""
+    calibration_consider: bool = False
+    """choice (with ``odometry_calibration``): treat the calibration as Schmidt *consider*
+    parameters: their uncertainty is carried into the pose covariance through the motion
+    model and their correlations are kept, but no range ever updates their estimate (it stays
+    at 0, the nominal wheels) or shrinks their variance.  The pose estimate is then the
+    uncalibrated one, its covariance honest about the constant wheel errors; a measurement
+    model's bias cannot be learnt as a wheel error (slam_core/ekf.py)."""
     wheel_ratio_prior_std: float = 0.002
     """prior std of the relative wheel diameter difference (right minus left)."""
     wheelbase_prior_std: float = 0.01
@@ -275,9 +282,12 @@ def validate(cfg: SlamConfig, source: str = "") -> None:
         _check(val in allowed, name, f"expected one of {', '.join(allowed)}, got {val!r}",
                source)
     for name in ("remove_contradicted", "verify_received", "exchange_confirmed_only",
-                 "corner_ends", "odometry_calibration", "reject_behind_confirmed"):
+                 "corner_ends", "odometry_calibration", "calibration_consider",
+                 "reject_behind_confirmed"):
         _check(isinstance(getattr(cfg, name), bool), name,
                f"expected true or false, got {getattr(cfg, name)!r}", source)
+    _check(not cfg.calibration_consider or cfg.odometry_calibration, "calibration_consider",
+           "needs odometry_calibration = true (the states it considers)", source)
     _check(1 <= cfg.degree <= 5, "degree", f"must be 1..5, got {cfg.degree}", source)
     _check(cfg.eps_cluster > cfg.degree, "eps_cluster", "must exceed the polynomial degree",
            source)

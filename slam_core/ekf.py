@@ -34,10 +34,15 @@ class PolyEKF:
 
     def __init__(self, max_landmarks: int, initial_pose: np.ndarray,
                  initial_cov: np.ndarray,
-                 calibration_std: tuple[float, float, float] | None = None) -> None:
+                 calibration_std: tuple[float, float, float] | None = None,
+                 calibration_consider: bool = False) -> None:
         self.max_landmarks = int(max_landmarks)
         #: 3 with the odometry calibration (a, b, s) at the end of the state, else 0
         self.n_calibration = 0 if calibration_std is None else 3
+        if calibration_consider and calibration_std is None:
+            raise ValueError("calibration_consider needs the calibration states")
+        #: Schmidt-Kalman: the calibration is *considered*, never estimated (see update)
+        self.calibration_consider = bool(calibration_consider)
         size = 3 + self.max_landmarks + self.n_calibration
         self._x_buf = np.zeros(size)
         self._P_buf = np.zeros(size * size)
@@ -74,6 +79,19 @@ class PolyEKF:
         scale error (relative); empty without calibration."""
         i = 3 + self.n_landmarks
         return self._x_buf[i: i + self.n_calibration]
+
+    @property
+    def considered(self) -> slice | None:
+        """Index range of the considered states (Schmidt), None when every state is estimated.
+
+        An update may change their cross-covariances with the other states (the optimal
+        gain's terms there are kept) but neither their estimate nor their own covariance
+        block: ``x[considered]`` keeps its prior mean and ``P[considered, considered]`` only
+        grows by nothing (the calibration has no process noise)."""
+        if not self.calibration_consider:
+            return None
+        n = self.dim
+        return slice(n - self.n_calibration, n)
 
     @property
     def P(self) -> np.ndarray:
@@ -258,11 +276,19 @@ class PolyEKF:
         self.last_nis = float(innovations @ S_inv_y)
         self.last_dof = len(innovations)
         x = self._x_buf[:n]
-        x += S_inv_y @ HP
-        x[2] = wrap_angle(float(x[2]))
+        dx = S_inv_y @ HP
         # P <- P - (H P)^T K^T, the product into preallocated storage
         scratch = self._PP_buf[: n * n].reshape(n, n)
         np.matmul(HP.T, KT, out=scratch)
+        if self.calibration_consider:
+            # Schmidt: zero gain on the considered states.  The other states' gain and the
+            # cross-covariance terms are the optimal ones; only the considered block of the
+            # covariance and their estimate stay as they were.
+            cal = slice(n - self.n_calibration, n)
+            dx[cal] = 0.0
+            scratch[cal, cal] = 0.0
+        x += dx
+        x[2] = wrap_angle(float(x[2]))
         P -= scratch
         return accepted
 

@@ -100,7 +100,8 @@ class PolySlam:
         P0 = np.diag(np.square(cfg.initial_pose_std))
         calibration = ((cfg.wheel_ratio_prior_std, cfg.wheelbase_prior_std,
                         cfg.wheel_scale_prior_std) if cfg.odometry_calibration else None)
-        self.ekf = PolyEKF(cfg.max_landmarks, np.zeros(3), P0, calibration)
+        self.ekf = PolyEKF(cfg.max_landmarks, np.zeros(3), P0, calibration,
+                           cfg.calibration_consider)
         self.landmarks = LandmarkStore(cfg.max_landmarks, cfg.degree, cfg.eps_bad)
         self.clusters = ClusterSet(cfg.max_clusters, cfg.eps_cluster + 1, cfg.cluster_radius_m)
         self.p0_norm = position_norm(np.diag(np.square(cfg.threshold_p0_std)))
@@ -1044,9 +1045,14 @@ class PolySlam:
         if innovation * innovation > cfg.coincidence_gate_chi2 * S:
             return False
         gain = PHt / S
+        correction = np.outer(gain, PHt)
+        cal = ekf.considered
+        if cal is not None:  # Schmidt, as in PolyEKF.update
+            gain[cal] = 0.0
+            correction[cal, cal] = 0.0
         ekf.x[:] += gain * innovation
         ekf.x[2] = math.remainder(float(ekf.x[2]), 2.0 * math.pi)
-        P -= np.outer(gain, PHt)
+        P -= correction
         rep.updates += 1
         return True
 

@@ -11,9 +11,9 @@ import pytest
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
-from firmware_bridge.simulation import dead_reckoning
+from firmware_bridge.simulation import dead_reckoning, run_single
 from mock_hw.world import load_world
-from slam_core.config import SlamConfig
+from slam_core.config import ConfigError, SlamConfig, validate
 from slam_core.ekf import PolyEKF
 from slam_core.geometry import wrap_angle
 from slam_core.slam import PolySlam
@@ -143,3 +143,67 @@ def test_dead_reckoning_covariance_covers_constant_wheel_errors():
     # chi^2 (3 dof) band of a 12-run average of time-averaged NEES, generously: [1, 6]
     assert 1.0 < calibrated < 6.0, nees[True]
     assert plain > 2 * calibrated, (plain, calibrated)
+
+
+def schmidt_reference(x: np.ndarray, P: np.ndarray, H: np.ndarray, y: np.ndarray,
+                      R: np.ndarray, considered: slice) -> tuple[np.ndarray, np.ndarray]:
+    """The Schmidt-Kalman update written from the textbook: the optimal gain with its
+    considered rows zeroed, and the Joseph form (valid for any gain)."""
+    S = H @ P @ H.T + R
+    K = P @ H.T @ np.linalg.inv(S)
+    K[considered] = 0.0
+    A = np.eye(len(x)) - K @ H
+    return x + K @ y, A @ P @ A.T + K @ R @ K.T
+
+
+@settings(max_examples=40, deadline=None, derandomize=True, database=None)
+@given(seed=st.integers(0, 2**20), n=st.integers(1, 6), k=st.integers(1, 5))
+def test_considered_calibration_is_the_schmidt_update(seed, n, k):
+    rng = np.random.default_rng(seed)
+    ekf = PolyEKF(20, rng.normal(size=3), np.diag([0.01, 0.01, 0.001]), CAL_STD,
+                  calibration_consider=True)
+    for _ in range(n):
+        ekf.add_landmark(rng.normal(), rng.normal(size=3) * 0.3, 0.02)
+    A = rng.normal(size=(ekf.dim, ekf.dim)) * 0.05
+    ekf.P[:, :] = A @ A.T + np.eye(ekf.dim) * 0.01
+    ekf.x[2] = 0.3  # away from the wrap
+    x, P = ekf.x.copy(), ekf.P.copy()
+    H_pose, H_c0 = rng.normal(size=(k, 3)), rng.normal(size=k)
+    slots = rng.integers(0, n, size=k)
+    y, R = rng.normal(size=k) * 0.01, np.full(k, 1e-3)
+    ekf.update(y, H_pose, H_c0, slots, R)
+    H = np.zeros((k, ekf.dim))
+    H[:, :3] = H_pose
+    H[np.arange(k), 3 + slots] = H_c0
+    cal = ekf.considered
+    assert cal == slice(3 + n, 6 + n)
+    x_ref, P_ref = schmidt_reference(x, P, H, y, np.diag(R), cal)
+    np.testing.assert_allclose(ekf.x, x_ref, atol=1e-12)
+    np.testing.assert_allclose(ekf.P, P_ref, atol=1e-12)
+    np.testing.assert_array_equal(ekf.x[cal], x[cal])
+    np.testing.assert_array_equal(ekf.P[cal, cal], P[cal, cal])
+
+
+def test_considered_calibration_keeps_the_plain_estimate_and_an_honest_covariance():
+    """With the calibration considered, a whole run's pose estimate is the uncalibrated
+    filter's up to the gains (a larger pose covariance weighs the map more), the calibration
+    estimate stays at the nominal wheels, and dead reckoning's covariance is the estimating
+    filter's (no update: Schmidt and full estimation are the same)."""
+    world = load_world("paper")
+    cal = SlamConfig(odometry_calibration=True)
+    consider = replace(cal, calibration_consider=True)
+    for seed in range(3):
+        a = dead_reckoning(world, "r2", seed, cal)
+        b = dead_reckoning(world, "r2", seed, consider)
+        np.testing.assert_array_equal(a.nees, b.nees)
+    seen = []
+    run = run_single(world, "r2", 0, consider, on_step=lambda agent: seen.append(
+        (agent.slam.ekf.x.copy(), agent.slam.ekf.P[-3:, -3:].copy())))
+    assert len({len(x) for x, _ in seen}) > 1, "the run added landmarks"
+    assert run.ate_rmse_m < run.dead_reckoning_ate_rmse_m * 1.5
+    prior = np.diag(np.square(CAL_STD))
+    for x, P_cal in seen:  # no range moved the calibration or shrank its variance
+        np.testing.assert_array_equal(x[-3:], 0.0)
+        np.testing.assert_allclose(P_cal, prior, rtol=1e-12, atol=1e-18)
+    with pytest.raises(ConfigError, match="calibration_consider"):
+        validate(SlamConfig(calibration_consider=True))

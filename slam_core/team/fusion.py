@@ -236,8 +236,13 @@ def fuse(slam: PolySlam, transform_prior: FrameTransform, rest_cov: np.ndarray,
                 PZ[:n, n:] = PZ[n:, :n].T
                 PZ[n:, n:] -= K_t @ S @ K_t.T
             else:
+                correction = K @ PHt.T
+                cal = ekf.considered
+                if cal is not None:  # Schmidt on the odometry calibration (PolyEKF.update)
+                    correction[cal, cal] = 0.0
+                    K[cal] = 0.0
                 Z += K @ y
-                PZ -= K @ PHt.T
+                PZ -= correction
             PZ = 0.5 * (PZ + PZ.T)
             result.fused = int(np.count_nonzero(ok[:k]))
             result.fused_tags = [(ov.slot, ov.tag) for ov, kept in zip(overlaps, ok[:k],
