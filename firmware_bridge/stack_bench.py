@@ -45,7 +45,11 @@ from typing import Any
 
 import numpy as np
 
+from firmware_bridge.daemon.config import StateConfig
+
 _START_TIMEOUT_S = 30.0
+_STATUS_INTERVAL_S = StateConfig.status_interval_s
+"""The daemon's default status.json cadence at T = 1 s (divided by the time scale)."""
 
 
 class MockSerialProcess:
@@ -289,7 +293,9 @@ def run_stack_bench(steps: int = 200, *, time_scale: float = 10.0, robot: str = 
                     "loop": {"period_s": period, "reconnect_interval_s": period},
                     "motion": {"plan": "schedule", "schedule_file": str(w.source),
                                "schedule_robot": robot, "at_end": "stop"},
-                    "state": {"dir": str(tmp_path / name), "snapshot_every": 10},
+                    # the status cadence scaled like the period: as at T = 1 s
+                    "state": {"dir": str(tmp_path / name), "snapshot_every": 10,
+                              "status_interval_s": _STATUS_INTERVAL_S / time_scale},
                     "slam": {"metres_per_count": 3.068e-5}, **extra}
 
         with MockSerialProcess(args, link=link, env=env) as emulator:
@@ -431,7 +437,7 @@ def run_loop_memory_bench(steps: int = 10_000, *, world: str = "paper-ideal", ro
     The daemon runs in this process against the in-process emulator (``k3emu://``) on a
     virtual clock: no sleeps, no pty, the period is 1 s of emulated time and a step costs
     only its CPU.  The robot explores (the map keeps changing); snapshots, the step log and
-    status.json are written every period as on the robot.  The emulator's own command log
+    status.json are written as on the robot.  The emulator's own command log
     is emptied every step (it is the emulator's memory, not the daemon's).
 
     Returns ``samples`` (step, traced bytes, peak traced bytes) every ``sample_every`` steps,

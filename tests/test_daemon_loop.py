@@ -275,6 +275,50 @@ def test_status_document(tmp_path):
     assert "NIS" in text and nis["state"] in text
 
 
+def written_statuses(monkeypatch, daemon: Daemon) -> list[tuple[str, int]]:
+    """(state, step) of every status.json the daemon writes (still written)."""
+    from firmware_bridge.daemon import loop as loop_mod
+    written: list[tuple[str, int]] = []
+    real = loop_mod.write_status
+
+    def recording(path, status):
+        written.append((status["state"], status["step"]))
+        real(path, status)
+
+    monkeypatch.setattr(loop_mod, "write_status", recording)
+    return written
+
+
+@pytest.mark.parametrize("interval_s, running_steps", [
+    (0.0, list(range(1, 13))),      # every period
+    (3.0, [1, 4, 7, 10, 12]),       # a state change, every 3 s, the stop reason at 12
+    (2.5, [1, 4, 7, 10, 12]),       # due at the first period 2.5 s after the last write
+    (1e6, [1, 12]),
+])
+def test_status_is_written_on_state_changes_and_every_interval(tmp_path, monkeypatch,
+                                                               interval_s, running_steps):
+    cfg = make_config(tmp_path, loop={"max_steps": 12},
+                      state={"status_interval_s": interval_s})
+    daemon = make_daemon(cfg, open_port())
+    written = written_statuses(monkeypatch, daemon)
+    daemon.run()
+    assert written[0] == ("waiting", 0)
+    assert [k for state, k in written if state == "running"] == running_steps
+    assert written[-1] == ("stopped", 12)  # the final state, whatever the interval
+    from firmware_bridge.daemon.status import read_status
+    assert read_status(cfg.state.dir / "status.json")["status_interval_s"] == interval_s
+
+
+def test_a_status_is_stale_after_three_periods_or_twice_its_interval():
+    from firmware_bridge.daemon.status import is_live, stale_after_s
+    assert stale_after_s({"period_s": 1.0}) == 5.0  # files of before the interval
+    assert stale_after_s({"period_s": 1.0, "status_interval_s": 3.0}) == 7.0
+    assert stale_after_s({"period_s": 4.0, "status_interval_s": 1.0}) == 12.0
+    doc = {"period_s": 1.0, "status_interval_s": 3.0, "state": "running",
+           "pid": __import__("os").getpid(), "updated_unix": 100.0}
+    assert is_live(doc, now_unix=106.9) and not is_live(doc, now_unix=107.1)
+
+
 # ---------------------------------------------------------------------- the CLI on a log
 @pytest.fixture(scope="module")
 def recorded(tmp_path_factory):

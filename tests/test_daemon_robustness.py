@@ -269,7 +269,8 @@ def no_space(*_args, **_kwargs):
 
 
 def test_failing_snapshots_show_in_status_then_stop_the_robot(tmp_path, monkeypatch):
-    cfg = make_config(tmp_path, state={"snapshot_every": 5, "max_snapshot_failures": 3})
+    cfg = make_config(tmp_path, state={"snapshot_every": 5, "max_snapshot_failures": 3,
+                                       "status_interval_s": 0.0})
     port = open_port()
     daemon = make_daemon(cfg, port)
     seen: list[dict] = []

@@ -136,6 +136,9 @@ class StateConfig:
     max_snapshot_failures: int = 3
     """Snapshots failing in a row (full disk, unwritable directory) after which the daemon
     stops the robot and exits; 0 = keep running."""
+    status_interval_s: float = 3.0
+    """status.json is rewritten when the daemon's state changes and otherwise at most this
+    often (s; loop clock); 0 = every period.  Its readers allow for it (``is_live``)."""
 
 
 @dataclass(frozen=True)
@@ -314,7 +317,7 @@ def config_from_document(doc: dict[str, Any], source: str = "<config>",
 
     st = _table(doc, "state", source)
     st.check_keys({"dir", "snapshot_every", "step_log", "on_bad_snapshot",
-                   "max_snapshot_failures"})
+                   "max_snapshot_failures", "status_interval_s"})
     dir_origin = "[state] dir"
     if "dir" in st.table:
         state_dir = base_dir / st.string("dir")
@@ -334,7 +337,8 @@ def config_from_document(doc: dict[str, Any], source: str = "<config>",
                             step_log=st.boolean("step_log", True),
                             on_bad_snapshot=st.choice("on_bad_snapshot", "refuse",
                                                       ON_BAD_SNAPSHOT),
-                            max_snapshot_failures=st.integer("max_snapshot_failures", 3, lo=0))
+                            max_snapshot_failures=st.integer("max_snapshot_failures", 3, lo=0),
+                            status_interval_s=st.number("status_interval_s", 3.0, lo=0.0))
 
     slam_table = doc.get("slam", {})
     if not isinstance(slam_table, dict):

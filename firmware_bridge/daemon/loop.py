@@ -6,7 +6,7 @@ One period (deadline ``d``)::
     R -> encoder counts ────► odometry increments ──► PolySlam.step (predict, update, map)
     G,1..G,5 -> ranges ──────────────────────────────┘
     N -> IR distances ──► ProximityGuard(plan command) ──► D (wheel speeds)
-    step record, snapshot every N steps, status.json, WATCHDOG=1
+    step record, snapshot every N steps, status.json (state change, status_interval_s), WATCHDOG=1
     sleep until d + T
 
 Link faults: a call that fails after the driver's retries marks the link for bring-up, so
@@ -110,7 +110,7 @@ class RollingStats:
     """Median, 99th percentile and maximum of the last ``size`` values.
 
     The window is also kept sorted (one bisect per value in and out), so the summary that
-    status.json asks for every period needs no sort of the whole window."""
+    status.json asks for needs no sort of the whole window."""
 
     def __init__(self, size: int = TIMING_WINDOW) -> None:
         self.values: deque[float] = deque(maxlen=size)
@@ -205,6 +205,8 @@ class Daemon:
         """(5,) the ranges the last filter step was given (for an observer: the live view)."""
         self._snapshot_error: str | None = None
         self._status_error: str | None = None
+        self._status_said: tuple[Any, ...] | None = None  # what the last status.json said
+        self._status_at_s = -math.inf  # loop clock of that write
         self._timing = {key: RollingStats() for key in
                         ("work", "io", "predict", "update", "extraction")}
         self._late_max_s = 0.0
@@ -595,7 +597,20 @@ class Daemon:
             self.notifier.status(f"running: step {self.slam.step_count}, "
                                  f"{self.slam.landmarks.count} landmarks, "
                                  f"{self.counters.overruns} overruns")
-        self._write_status()
+        if self._status_due(now):
+            self._write_status()
+
+    def _status_key(self) -> tuple[Any, ...]:
+        """What a reader of status.json must see at once when it changes."""
+        return (self.state, self.waiting_reason, self.stop_reason,
+                self._snapshot_failures_in_row, self._status_error)
+
+    def _status_due(self, now_s: float) -> bool:
+        """status.json is rewritten when its state changes, else every ``status_interval_s``
+        of the loop clock (its temp file and rename were the largest part of a period's
+        logging; ``is_live`` allows for the interval, which the file states)."""
+        return (now_s - self._status_at_s >= self.cfg.state.status_interval_s
+                or self._status_key() != self._status_said)
 
     def status(self) -> dict[str, Any]:
         """The status document (see :mod:`firmware_bridge.daemon.status`)."""
@@ -618,6 +633,7 @@ class Daemon:
             "format": STATUS_FORMAT, "version": STATUS_VERSION, "robot_id": cfg.robot_id,
             "pid": os.getpid(), "updated_unix": time.time(), "state": self.state,
             "stop_reason": self.stop_reason, "period_s": cfg.loop.period_s,
+            "status_interval_s": cfg.state.status_interval_s,
             "waiting_for": self.waiting_reason if self.state == "waiting" else None,
             "step": slam.step_count, "session": self.session,
             "resumed_from_step": self.resumed_from,
@@ -645,6 +661,7 @@ class Daemon:
         }
 
     def _write_status(self) -> None:
+        self._status_at_s = self.clock.monotonic()
         try:
             write_status(self.store.status_path, self.status())
         except OSError as err:  # said once (journal and STATUS=), not every period
@@ -653,10 +670,11 @@ class Daemon:
                 log.error("%s", problem)
                 self.notifier.status(f"{self.state}: {problem}")
             self._status_error = problem
-            return
-        if self._status_error is not None:
-            log.warning("%s written again", self.store.status_path)
-            self._status_error = None
+        else:
+            if self._status_error is not None:
+                log.warning("%s written again", self.store.status_path)
+                self._status_error = None
+        self._status_said = self._status_key()
 
     # ------------------------------------------------------------------ shutdown
     def _emergency_stop(self) -> bool:

@@ -2,7 +2,7 @@
 
     <state dir>/snapshot.bin     latest snapshot (slam_core.snapshot container)
     <state dir>/steps.log        step log (firmware_bridge.daemon.steplog)
-    <state dir>/status.json      status, rewritten every period (firmware_bridge.daemon.status)
+    <state dir>/status.json      status, rewritten every few s (firmware_bridge.daemon.status)
     <state dir>/lock             flock held by the running daemon (its pid inside)
     <state dir>/session          the last session number started here
 
@@ -64,7 +64,7 @@ def write_atomic(path: Path, data: bytes, *, durable: bool = True) -> None:
     Renamed over an existing file, a file whose blocks are still to be allocated is
     flushed on the spot (ext4's ``auto_da_alloc``, for what a crash would otherwise leave
     empty): measured on ext4 here, create + write + rename over the old file 192 us CPU,
-    with the blocks allocated first 157 us; status.json is written so every period."""
+    with the blocks allocated first 157 us; status.json is written so."""
     head, name = os.path.split(path)
     tmp = os.path.join(head, f".{name}.tmp-{os.getpid()}")
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_CLOEXEC, 0o640)

@@ -1,7 +1,10 @@
 """``status.json``: what a running daemon is doing, for ``polyslam status``.
 
-The daemon rewrites ``<state dir>/status.json`` every period (temp file and rename, no
-fsync: it is rewritten a second later anyway, and a reader always sees a whole file).
+The daemon rewrites ``<state dir>/status.json`` (temp file and rename, no fsync: it is
+rewritten seconds later anyway, and a reader always sees a whole file) when its ``state``,
+``waiting_for``, ``stop_reason`` or snapshot failures change, and otherwise every
+``status_interval_s`` (``[state]``, 3 s; 0 = every period): the file's creation and rename
+were the largest part of a period's logging CPU.
 Chosen over a UNIX socket because it needs no server thread in the control loop, works
 for any reader (``cat``, ``jq``, a web page) and still says something after the daemon
 died: the last state and the time it was written.
@@ -9,7 +12,8 @@ died: the last state and the time it was written.
 Top-level keys (times in Unix seconds, durations in ms, lengths in m, angles in degrees):
 ``format`` ("polyslam-status"), ``version`` (1), ``robot_id``, ``pid``, ``updated_unix``,
 ``state`` (``starting``, ``waiting`` for the robot, ``running``, ``lost``, ``stopping``,
-``stopped``), ``waiting_for`` (why, while ``waiting``), ``period_s``, ``step``,
+``stopped``), ``waiting_for`` (why, while ``waiting``), ``period_s``,
+``status_interval_s``, ``step``,
 ``session``, ``resumed_from_step``, ``pose``
 (``x_m``, ``y_m``, ``theta_deg``, ``std`` [m, m, deg]), ``landmarks``,
 ``confirmed_landmarks``, ``clusters``, ``consistency`` (NIS over the last
@@ -80,11 +84,19 @@ def pid_alive(pid: int) -> bool:
     return True
 
 
+def stale_after_s(status: dict[str, Any]) -> float:
+    """Age (s) beyond which a live daemon's status file is overdue: 3 periods, or one
+    period and twice the status interval, at least 5 s."""
+    period = float(status.get("period_s", 1.0))
+    interval = float(status.get("status_interval_s", 0.0))
+    return max(3.0 * period, period + 2.0 * interval, 5.0)
+
+
 def is_live(status: dict[str, Any], now_unix: float | None = None) -> bool:
-    """The daemon is running and wrote the status recently (3 periods, at least 5 s)."""
+    """The daemon is running and wrote the status recently (:func:`stale_after_s`)."""
     now = time.time() if now_unix is None else now_unix
     age = now - float(status.get("updated_unix", 0.0))
-    fresh = age <= max(3.0 * float(status.get("period_s", 1.0)), 5.0)
+    fresh = age <= stale_after_s(status)
     return (fresh and status.get("state") not in ("stopped",)
             and pid_alive(int(status.get("pid", -1))))
 
