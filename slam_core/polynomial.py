@@ -191,31 +191,54 @@ def ray_hit(xi_ref: float, coeffs: list[float], c0: float, lo: float, hi: float,
     u = ou + t * du
     if 0.0 < t < 1e6 and lo - 1e-9 <= u <= hi + 1e-9 and abs(f) < 1e-7:
         return t, der  # p' at the last iterate; the final step was < 1e-10
-    return _first_root(xi_ref, np.array(coeffs), c0, lo, hi, ou, ov, du, dv)
+    return _first_root(xi_ref, coeffs, c0, lo, hi, ou, ov, du, dv)
 
 
-def _first_root(xi_ref: float, shape: np.ndarray, c0: float, lo: float, hi: float,
+def _ray_polynomial(xi_ref: float, shape: list[float], c0: float, ou: float, ov: float,
+                    du: float, dv: float) -> list[float]:
+    """Coefficients (highest power first) of F(t) = p(ou + t du) - (ov + t dv), by Horner
+    in t: acc = (acc + b) (w0 + du t).  Plain floats, the same values as numpy's
+    ``polymul``/``polyadd`` (which drop a product's leading zeros and sum products from
+    +0.0; ``+ 0.0`` below does the latter) at a tenth of their cost."""
+    w0 = ou - xi_ref
+    acc = [0.0]
+    for b in shape:
+        acc[-1] += b
+        i = 0
+        while i < len(acc) - 1 and acc[i] == 0.0:
+            i += 1
+        a = acc[i:] if acc[i] != 0.0 else [0.0]
+        if du == 0.0:
+            acc = [x * w0 + 0.0 for x in a]
+        else:
+            acc = [a[0] * du + 0.0]
+            acc += [a[j] * du + a[j - 1] * w0 + 0.0 for j in range(1, len(a))]
+            acc.append(a[-1] * w0 + 0.0)
+    acc[-1] += c0
+    if len(acc) < 2:
+        return [0.0 - dv, acc[0] - ov]
+    acc[-2] -= dv
+    acc[-1] -= ov
+    return acc
+
+
+def _first_root(xi_ref: float, coeffs: list[float], c0: float, lo: float, hi: float,
                 ou: float, ov: float, du: float, dv: float) -> tuple[float, float] | None:
     """The nearest t > 0 where the ray meets the curve inside its domain, from all real
     roots of F(t) as a polynomial in t, with p' there; None when there is none."""
-    w0 = ou - xi_ref
-    poly_t = np.zeros(1)
-    for b in shape:  # Horner in t: acc = (acc + b) * (w0 + du t)
-        poly_t = np.polymul(np.polyadd(poly_t, [b]), [du, w0])
-    poly_t = np.polyadd(poly_t, [c0])
-    poly_t = np.polysub(poly_t, [dv, ov])
-    scale = float(np.max(np.abs(poly_t))) if len(poly_t) else 0.0
-    lead = np.flatnonzero(np.abs(poly_t) > 1e-12 * scale)
-    if scale == 0.0 or len(poly_t) - lead[0] < 2:
+    poly_t = _ray_polynomial(xi_ref, coeffs, c0, ou, ov, du, dv)
+    scale = max(abs(a) for a in poly_t)
+    lead = next((i for i, a in enumerate(poly_t) if abs(a) > 1e-12 * scale), len(poly_t))
+    if scale == 0.0 or len(poly_t) - lead < 2:
         return None
-    roots = np.roots(poly_t[lead[0]:])
+    roots = np.roots(np.array(poly_t[lead:])).tolist()
     best = None
     for r in roots:
         if abs(r.imag) > 1e-9 or r.real <= 0.0:
             continue
         u = ou + r.real * du
         if lo - 1e-9 <= u <= hi + 1e-9 and (best is None or r.real < best):
-            best = float(r.real)
+            best = r.real
     if best is None:
         return None
-    return best, float(polyder(shape, ou + best * du - xi_ref))
+    return best, float(polyder(np.array(coeffs), ou + best * du - xi_ref))
