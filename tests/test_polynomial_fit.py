@@ -85,3 +85,28 @@ def test_ray_intersection_is_on_the_curve_and_first(b3, b2, b1, ox, oy, phi):
     assert abs(polyval(shape, 0.0, x) - y) < 1e-7
     assert abs(x) <= 2.0 + 1e-9
     assert any(abs(ts[i] - t) < 2e-3 for i in crossing)
+
+
+def _numpy_ray_polynomial(xi_ref, shape, c0, ou, ov, du, dv):
+    """F(t) = p(ou + t du) - (ov + t dv) as numpy's polynomial routines build it."""
+    poly_t = np.zeros(1)
+    for b in shape:
+        poly_t = np.polymul(np.polyadd(poly_t, [b]), [du, ou - xi_ref])
+    return np.polysub(np.polyadd(poly_t, [c0]), [dv, ov])
+
+
+def test_the_ray_polynomial_is_numpys_to_the_bit():
+    from slam_core.polynomial import _ray_polynomial
+    rng = np.random.default_rng(16)
+    for _ in range(3000):
+        shape = list(rng.uniform(-2, 2, rng.integers(1, 5)) * 10.0 ** rng.uniform(-3, 1))
+        if rng.random() < 0.1:
+            shape[0] = 0.0  # a leading zero numpy's polymul drops
+        angle = rng.choice([0.0, math.pi / 2, math.pi, rng.uniform(-math.pi, math.pi)])
+        du, dv = math.cos(angle), math.sin(angle)
+        if rng.random() < 0.1:
+            du = 0.0
+        xi_ref, c0, ou, ov = rng.uniform(-5, 5, 4).tolist()
+        ours = np.array(_ray_polynomial(xi_ref, shape, c0, ou, ov, du, dv))
+        ref = _numpy_ray_polynomial(xi_ref, shape, c0, ou, ov, du, dv)
+        assert ours.shape == ref.shape and np.array_equal(ours, ref)
