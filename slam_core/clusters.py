@@ -6,17 +6,24 @@ import numpy as np
 
 
 class ClusterSet:
-    """Up to ``max_clusters`` clusters of at most ``capacity`` points (x1, x2, weight)."""
+    """Up to ``max_clusters`` clusters of at most ``capacity`` points (x1, x2, weight),
+    each with the ray it was read along when known: ``rays`` (origin x1, x2, heading;
+    nan: unknown) and ``sensors`` (the sensor's index, -1: unknown).  The rays are not
+    in snapshots (a restored filter's cluster points have none)."""
 
     def __init__(self, max_clusters: int, capacity: int, radius_m: float) -> None:
         self.points = np.zeros((max_clusters, capacity, 3))
+        self.rays = np.full((max_clusters, capacity, 3), np.nan)
+        self.sensors = np.full((max_clusters, capacity), -1, np.int64)
         self.count = np.zeros(max_clusters, np.int64)
         self.last_step = np.full(max_clusters, -1, np.int64)
         self.radius_m = radius_m
         self._slot_index = np.arange(capacity)
 
-    def add(self, point: np.ndarray, weight: float, step: int) -> int:
-        """Insert the point into the cluster with most neighbours within R (or a new one).
+    def add(self, point: np.ndarray, weight: float, step: int,
+            ray: tuple[float, float, float] | None = None, sensor: int = -1) -> int:
+        """Insert the point into the cluster with most neighbours within R (or a new one),
+        with the ray ``(origin x1, x2, heading)`` of sensor ``sensor`` it was read along.
 
         Returns the index of the cluster that received it.
         """
@@ -29,6 +36,8 @@ class ClusterSet:
             best = int(empty[0]) if len(empty) else int(np.argmin(self.last_step))
             self.count[best] = 0
         self.points[best, self.count[best]] = (point[0], point[1], weight)
+        self.rays[best, self.count[best]] = ray if ray is not None else np.nan
+        self.sensors[best, self.count[best]] = sensor
         self.count[best] += 1
         self.last_step[best] = step
         return best
@@ -44,6 +53,8 @@ class ClusterSet:
         c = int(self.count[index])
         n = min(n, c)
         self.points[index, : c - n] = self.points[index, n:c]
+        self.rays[index, : c - n] = self.rays[index, n:c]
+        self.sensors[index, : c - n] = self.sensors[index, n:c]
         self.count[index] = c - n
 
     def expire(self, step: int, max_age_steps: int) -> None:

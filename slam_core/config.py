@@ -187,6 +187,13 @@ class SlamConfig:
     corner_ends: bool = True
     """beam model: a landmark's end point inside the beam answers at any incidence (a
     landmark most often ends where it meets another wall: a corner reflector)."""
+    echo_placement_iterations: int = 0
+    """beam model: before a cluster becomes a landmark, its readings are re-placed at their
+    range along the direction of the fitted curve's first echo instead of the axis, and
+    refitted, this many times (slam_core/echo_placement.py); 0: on the axis (the paper)."""
+    point_reflector_extent_m: float = 0.10
+    """with echo placement: a cluster whose re-placed readings span less than this is one
+    point's echoes (a corner or an edge heard while driving past), not a wall: dropped."""
     beam_window: str = "rho"
     """beam model: a reading within ``rho`` (or ``sigma``) of the first echo predicted from
     the map is that landmark's (an update row, then gated by ``beam_gate_chi2``)."""
@@ -273,9 +280,10 @@ def validate(cfg: SlamConfig, source: str = "") -> None:
         val = getattr(cfg, name)
         _check(isinstance(val, int) and not isinstance(val, bool) and val >= 1, name,
                f"expected a positive integer, got {val!r}", source)
-    val = cfg.provisional_max_age_steps
-    _check(isinstance(val, int) and not isinstance(val, bool) and val >= 0,
-           "provisional_max_age_steps", f"expected an integer >= 0, got {val!r}", source)
+    for name in ("provisional_max_age_steps", "echo_placement_iterations"):
+        val = getattr(cfg, name)
+        _check(isinstance(val, int) and not isinstance(val, bool) and val >= 0,
+               name, f"expected an integer >= 0, got {val!r}", source)
     for name, allowed in (("shorter_readings", SHORTER_READINGS),
                           ("beam_window", BEAM_WINDOWS), ("map_full", MAP_FULL_POLICIES)):
         val = getattr(cfg, name)
@@ -302,7 +310,8 @@ def validate(cfg: SlamConfig, source: str = "") -> None:
     for name in ("merge_min_overlap_m", "merge_gap_m", "wheel_slip_std", "shape_noise_std_m",
                  "slope_uncertainty_scale", "loop_closure_gate_chi2", "align_gate_chi2",
                  "refind_gate_chi2", "refind_max_angle_deg", "coincidence_gate_chi2",
-                 "merge_gate_chi2", "wheel_ratio_prior_std", "wheelbase_prior_std",
+                 "merge_gate_chi2", "point_reflector_extent_m", "wheel_ratio_prior_std",
+                 "wheelbase_prior_std",
                  "wheel_scale_prior_std",
                  "position_noise_std_m", "heading_noise_std_rad", "min_range_m",
                  "min_incidence_sin"):

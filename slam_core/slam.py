@@ -26,6 +26,7 @@ from slam_core.beam_model import CurveSamples, CurveShape, ShapeCache, first_ech
 from slam_core.clusters import ClusterSet
 from slam_core.config import SlamConfig
 from slam_core.consistency import NisMonitor
+from slam_core.echo_placement import BeamSensor, place_at_echo
 from slam_core.ekf import PolyEKF
 from slam_core.errors import MapFullError
 from slam_core.iterated import iterate_association
@@ -73,6 +74,8 @@ class StepReport:
     """beam model: readings shorter than the first echo predicted (something in between)."""
     behind_wall: int = 0
     """readings not mapped: their ray crosses a confirmed landmark (reject_behind_confirmed)."""
+    point_reflectors: int = 0
+    """clusters dropped as one point's echoes (echo_placement_iterations)."""
     nis: float = 0.0
     """y^T S^-1 y of the applied update rows (0 without an update)."""
     nis_dof: int = 0
@@ -125,6 +128,7 @@ class PolySlam:
         self._cos_spec = [math.cos(b) for _, b in beams]
         self._half_rad = np.array(self._half)
         self._beam_on = any(h > 0 for h in self._half)
+        self._beam_sensors = [BeamSensor(h, b) if h > 0 else None for h, b in beams]
         #: slot -> the beam model's samples of its shape, kept while the shape is unchanged
         self._curve_shapes = ShapeCache()
         self._joint_gates = chi2_gates(cfg.n_sensors)
@@ -233,7 +237,9 @@ class PolySlam:
                     rep.behind_wall += 1
                 else:
                     rep.unmapped += 1
-                    self._add_unmapped(p, weight, rep)
+                    self._add_unmapped(p, weight, rep,
+                                       (origins[j, 0], origins[j, 1], phis[j]),
+                                       int(sensors[r]))
             # merges that refits made possible, once every point of the step is placed
             for lid in self._pending_merges:
                 slot = self._slot_of(lid)
@@ -684,18 +690,36 @@ class PolySlam:
         if k + 1 > self.config.eps_bad:
             self._refit(slot, rep)
 
-    def _add_unmapped(self, point: np.ndarray, weight: float, rep: StepReport) -> None:
-        cfg = self.config
-        index = self.clusters.add(point, weight, self.step_count)
-        if self.clusters.count[index] > cfg.eps_cluster:
-            pts = self.clusters.points[index, : self.clusters.count[index]]
+    def _add_unmapped(self, point: np.ndarray, weight: float, rep: StepReport,
+                      ray: tuple[float, float, float] | None = None, sensor: int = -1
+                      ) -> None:
+        """Put a point into a cluster (read along ``ray`` = origin x1, x2, heading of
+        ``sensor``, when known); a full cluster becomes a landmark."""
+        cfg, clusters = self.config, self.clusters
+        index = clusters.add(point, weight, self.step_count, ray, sensor)
+        count = clusters.count[index]
+        if count > cfg.eps_cluster:
+            pts = clusters.points[index, :count]
             fit = fit_polynomial(pts[:, :2], pts[:, 2], cfg.degree,
                                  noise_std_m=cfg.range_noise_std_m)
             if fit.rms_m > cfg.max_fit_rms_m:
                 # choice: points of two surfaces (a corner): forget the older half
-                self.clusters.drop_oldest(index, len(pts) // 2)
+                clusters.drop_oldest(index, len(pts) // 2)
                 return
-            self.clusters.take(index)
+            if cfg.echo_placement_iterations and self._beam_on:
+                rays = clusters.rays[index, :count]
+                beams = [self._beam_sensors[i] if i >= 0 and np.isfinite(rays[j, 0]) else None
+                         for j, i in enumerate(clusters.sensors[index, :count].tolist())]
+                placed = place_at_echo(pts[:, :2], pts[:, 2], rays[:, :2], rays[:, 2], beams,
+                                       fit, cfg.degree, cfg.range_noise_std_m,
+                                       cfg.max_fit_rms_m, cfg.echo_placement_iterations,
+                                       cfg.point_reflector_extent_m, cfg.cluster_radius_m)
+                if placed.point_reflector:
+                    clusters.take(index)
+                    rep.point_reflectors += 1
+                    return
+                fit = placed.fit
+            clusters.take(index)
             self._insert(fit, rep)
 
     def _refit(self, slot: int, rep: StepReport) -> None:
