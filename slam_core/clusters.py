@@ -8,8 +8,7 @@ import numpy as np
 class ClusterSet:
     """Up to ``max_clusters`` clusters of at most ``capacity`` points (x1, x2, weight),
     each with the ray it was read along when known: ``rays`` (origin x1, x2, heading;
-    nan: unknown) and ``sensors`` (the sensor's index, -1: unknown).  The rays are not
-    in snapshots (a restored filter's cluster points have none)."""
+    nan: unknown) and ``sensors`` (the sensor's index, -1: unknown)."""
 
     def __init__(self, max_clusters: int, capacity: int, radius_m: float) -> None:
         self.points = np.zeros((max_clusters, capacity, 3))

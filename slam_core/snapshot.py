@@ -86,7 +86,7 @@ def max_snapshot_bytes(config: SlamConfig) -> int:
     before it is read)."""
     dim = 3 + config.max_landmarks
     arrays = 8 * (dim * dim + dim * (8 + config.degree + 3 * (config.eps_bad + 1))
-                  + config.max_clusters * (3 * (config.eps_cluster + 1) + 2)
+                  + config.max_clusters * (7 * (config.eps_cluster + 1) + 2)
                   + 3 * config.max_landmarks * MAX_PROVENANCE_PER_LANDMARK)
     return 2 * arrays + (1 << 20)  # the JSON header (meta, slam config) well below 1 MB
 
@@ -169,6 +169,8 @@ def slam_to_plain(slam: PolySlam) -> dict[str, np.ndarray]:
         "cl.points": cl.points.copy(),
         "cl.count": cl.count.copy(),
         "cl.last_step": cl.last_step.copy(),
+        "cl.rays": cl.rays.copy(),
+        "cl.sensors": cl.sensors.copy(),
         "step_count": np.array(slam.step_count, np.int64),
         "map_full_events": np.array(slam.map_full_events, np.int64),
     }
@@ -283,6 +285,8 @@ def _expected_layout(config: SlamConfig, n: int) -> dict[str, tuple[str, tuple[i
         "cl.points": (f8, (config.max_clusters, capacity, 3)),
         "cl.count": (i8, (config.max_clusters,)),
         "cl.last_step": (i8, (config.max_clusters,)),
+        "cl.rays": (f8, (config.max_clusters, capacity, 3)),
+        "cl.sensors": (i8, (config.max_clusters, capacity)),
         "step_count": (i8, ()),
         "map_full_events": (i8, ()),
     }
@@ -330,6 +334,11 @@ def slam_from_plain(plain: Mapping[str, np.ndarray], config: SlamConfig) -> Poly
         plain = {**plain, "lm.seen_from": np.full((n, 2), np.nan)}
     if "lm.slope_var" not in plain:  # written before snapshots kept the slopes' variance
         plain = {**plain, "lm.slope_var": np.zeros(n)}
+    if "cl.rays" not in plain and "cl.sensors" not in plain:
+        # written before cluster points kept their rays: unknown (they stay on their axes)
+        capacity = config.eps_cluster + 1
+        plain = {**plain, "cl.rays": np.full((config.max_clusters, capacity, 3), np.nan),
+                 "cl.sensors": np.full((config.max_clusters, capacity), -1, np.int64)}
     missing = sorted(set(layout) - set(plain))
     extra = sorted(set(plain) - set(layout) - set(PROVENANCE_KEYS))
     _check(not missing, missing[0] if missing else "", "missing")
@@ -344,8 +353,15 @@ def slam_from_plain(plain: Mapping[str, np.ndarray], config: SlamConfig) -> Poly
         _check(bool(np.all(np.isfinite(arrays[key]))), key, "non-finite values")
     _check(not bool(np.any(np.isinf(arrays["lm.seen_from"]))), "lm.seen_from",
            "infinite values (nan marks a landmark not extracted here)")
-    for key in ("ekf.x", "lm.xi_ref", "lm.domain", "lm.qbad", "cl.points", "lm.seen_from"):
-        coords = arrays[key][..., :2] if key in ("lm.qbad", "cl.points") else arrays[key]
+    _check(not bool(np.any(np.isinf(arrays["cl.rays"]))), "cl.rays",
+           "infinite values (nan marks a point whose ray is unknown)")
+    cs = arrays["cl.sensors"]
+    _check(bool(np.all((cs >= -1) & (cs < config.n_sensors))), "cl.sensors",
+           f"outside -1..{config.n_sensors - 1}")
+    for key in ("ekf.x", "lm.xi_ref", "lm.domain", "lm.qbad", "cl.points", "lm.seen_from",
+                "cl.rays"):
+        coords = arrays[key][..., :2] if key in ("lm.qbad", "cl.points", "cl.rays") \
+            else arrays[key]
         worst = float(np.nanmax(np.abs(coords), initial=0.0))  # (x1, x2, weight) points
         _check(worst <= MAX_COORDINATE_M, key,
                f"value {worst:.6g} beyond {MAX_COORDINATE_M:g} m (not a robot's map)")
@@ -402,6 +418,8 @@ def slam_from_plain(plain: Mapping[str, np.ndarray], config: SlamConfig) -> Poly
     cl.points[:] = arrays["cl.points"]
     cl.count[:] = cc
     cl.last_step[:] = arrays["cl.last_step"]
+    cl.rays[:] = arrays["cl.rays"]
+    cl.sensors[:] = cs
     slam.step_count = step
     slam.map_full_events = int(arrays["map_full_events"])
     slam.provenance, slam.received_ids = provenance, received

@@ -46,7 +46,8 @@ def _state_equal(a: PolySlam, b: PolySlam) -> None:
     assert pa.keys() == pb.keys()
     for key in pa:
         assert pa[key].dtype == pb[key].dtype, key
-        assert np.array_equal(pa[key], pb[key]), key  # exact, not approximately
+        # exact, not approximately (nan: a cluster point's unknown ray, in both)
+        assert np.array_equal(pa[key], pb[key], equal_nan=pa[key].dtype.kind == "f"), key
 
 
 def test_restored_filter_steps_bit_identically(mid_run):
@@ -372,3 +373,25 @@ def test_the_slopes_variance_survives_a_snapshot():
     assert snapshot.slam_from_plain(plain, cfg).landmarks.slope_var[slot] == 2.5e-4
     old = {k: v for k, v in plain.items() if k != "lm.slope_var"}
     assert snapshot.slam_from_plain(old, cfg).landmarks.slope_var[slot] == 0.0
+
+
+def test_the_cluster_points_rays_survive_a_snapshot():
+    """With echo_placement_iterations > 0 a cluster's readings are re-placed from their
+    rays: a resumed filter must have them (older snapshots, without them, load as unknown:
+    nan and sensor -1); a sensor index out of range is refused."""
+    cfg = SlamConfig(echo_placement_iterations=3)
+    slam = PolySlam(cfg)
+    slam.clusters.add(np.array([1.0, 2.0]), 1.0, 0, (0.5, 0.25, 1.2), 3)
+    plain = snapshot.slam_to_plain(slam)
+    back = snapshot.slam_from_plain(plain, cfg).clusters
+    np.testing.assert_array_equal(back.rays, slam.clusters.rays)
+    np.testing.assert_array_equal(back.sensors, slam.clusters.sensors)
+    assert back.sensors[0, 0] == 3 and back.rays[0, 0, 2] == 1.2
+    old = {k: v for k, v in plain.items() if k not in ("cl.rays", "cl.sensors")}
+    back = snapshot.slam_from_plain(old, cfg).clusters
+    assert np.isnan(back.rays).all() and (back.sensors == -1).all()
+    bad = dict(plain)
+    bad["cl.sensors"] = plain["cl.sensors"].copy()
+    bad["cl.sensors"][0, 0] = cfg.n_sensors
+    with pytest.raises(snapshot.SnapshotError, match="cl.sensors"):
+        snapshot.slam_from_plain(bad, cfg)
