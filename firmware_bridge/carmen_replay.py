@@ -64,10 +64,13 @@ from slam_core.team.transform import detection_between, frame_transform
 KHEPERA_BEAMS_DEG = (-90.0, -45.0, 0.0, 45.0, 90.0)
 #: Estimator options of a replay (issue 14, docs/algorithm-choices.md): on the six logs,
 #: 3 seeds, 37 beams, they lowered µ on every log (3-25x), ATE on four and ν on five; the
-#: scan-to-map alignment (s2) then lowered ATE on five of six.
+#: scan-to-map alignment (s2) then lowered ATE on five of six.  Walls are not opaque here
+#: (``reject_behind_confirmed``, on by default for the sonar's multipath echoes): a laser
+#: has no such echoes, and with it on the 37-beam replay was less accurate on most logs and
+#: took 1.3-3x the CPU per scan (session 5, docs/algorithm-choices.md).
 REPLAY_ESTIMATOR = {"association": "mahalanobis", "update_iterations": 3,
                     "slope_uncertainty_scale": 3.0, "loop_closure_gate_chi2": 9.0,
-                    "scan_alignment": "map"}
+                    "scan_alignment": "map", "reject_behind_confirmed": False}
 #: Laser range noise (m) the filter assumes before any extra noise (SICK LMS, ~1 cm, plus
 #: the residual error of the corrected poses).
 LASER_NOISE_STD_M = 0.02

@@ -38,14 +38,17 @@ class Rows:
     slots: np.ndarray
     """(k,) landmark slot of each row."""
     R: np.ndarray
-    """(k,) measurement variances."""
+    """(k,) measurement variances, or (k, k) their covariance when rows are correlated
+    (``SlamConfig.shape_correlation_length_m``)."""
 
     def take(self, idx: np.ndarray) -> Rows:
-        return Rows(self.y[idx], self.H_pose[idx], self.H_c0[idx], self.slots[idx], self.R[idx])
+        R = self.R[np.ix_(idx, idx)] if self.R.ndim == 2 else self.R[idx]
+        return Rows(self.y[idx], self.H_pose[idx], self.H_c0[idx], self.slots[idx], R)
 
 
 def innovation_covariance(rows: Rows, P: np.ndarray) -> np.ndarray:
-    """``S = H P Hᵀ + diag(R)`` (k, k) from the 3 pose columns and the rows' c0 columns."""
+    """``S = H P Hᵀ + R`` (k, k) from the 3 pose columns and the rows' c0 columns (R the
+    rows' variances, or their full covariance)."""
     k = len(rows.y)
     cols, where = np.unique(rows.slots, return_inverse=True)
     gather = np.concatenate([[0, 1, 2], 3 + cols])
@@ -53,7 +56,10 @@ def innovation_covariance(rows: Rows, P: np.ndarray) -> np.ndarray:
     Hs[:, :3] = rows.H_pose
     Hs[np.arange(k), 3 + where] = rows.H_c0
     S = Hs @ P[np.ix_(gather, gather)] @ Hs.T
-    S[np.diag_indices(k)] += rows.R
+    if rows.R.ndim == 2:
+        S += rows.R
+    else:
+        S[np.diag_indices(k)] += rows.R
     return S
 
 

@@ -95,6 +95,16 @@ class SlamConfig:
     """choice: 0 = the paper's exact shapes; s > 0 folds s^2 x each landmark's slope variance
     (its fit's, plus the heading variance of the pose it was made from) into R per row:
     R_i += s^2 var(b_1) (w / g)^2, w the hit's offset from xi_ref."""
+    slope_uncertainty_correlated: bool = False
+    """choice (issue 14): False = the slope term above on the diagonal of R only; True = as
+    the rank-one covariance of the rows on one landmark, R_ij += s^2 var(b_1) J_i J_j with
+    J_i = w_i / g_i (one slope error tilts every row on that landmark the same way)."""
+    shape_correlation_length_m: float = 0.0
+    """choice (issue 14): 0 = every range row's shape_noise_std_m is independent (the
+    paper's diagonal R); > 0: rows of one step on the same landmark share it, correlated by
+    exp(-|u_i - u_j| / this) along the variate axis (the cubic's misfit of the true boundary
+    is smooth along it, so k beams on one wall are not k independent looks).  R becomes a
+    full k x k matrix; its diagonal is unchanged."""
 
     loop_closure_gate_chi2: float = 0.0
     """choice: 0 = the paper (a freshly extracted polynomial that overlaps a landmark is
@@ -112,6 +122,16 @@ class SlamConfig:
     """choice (issue 14): 0 = the paper (two landmarks a refit made overlap merge, the map
     moves, the robot does not); > 0: their offset is first an EKF measurement of both c0s
     (gated by this chi^2, 1 dof), which corrects the pose through their correlations."""
+    merge_keeps_axis: bool = False
+    """choice (issue 14): False = the paper (a merged polynomial takes the variate axis of
+    the points' principal direction); True = it keeps the kept landmark's axis, so that c0
+    stays the quantity its row of P describes (a flipped axis turns c0 from a y value into
+    an x value while its variance and correlations stay those of the y value)."""
+    merge_requires_compatibility: bool = False
+    """choice (issue 14): with loop_closure_gate_chi2 (or refind_gate_chi2) > 0, False = a
+    new curve whose offset from the landmark it overlaps fails the gate is still merged into
+    it (the paper's Euclidean test decides); True = it is dropped: statistically not that
+    boundary, and too close to it to be a new one."""
     refind_max_angle_deg: float = 5.0
     """refind: the curves' directions may differ by 3 sigma_theta plus this."""
 
@@ -291,7 +311,8 @@ def validate(cfg: SlamConfig, source: str = "") -> None:
                source)
     for name in ("remove_contradicted", "verify_received", "exchange_confirmed_only",
                  "corner_ends", "odometry_calibration", "calibration_consider",
-                 "reject_behind_confirmed"):
+                 "reject_behind_confirmed", "slope_uncertainty_correlated",
+                 "merge_keeps_axis", "merge_requires_compatibility"):
         _check(isinstance(getattr(cfg, name), bool), name,
                f"expected true or false, got {getattr(cfg, name)!r}", source)
     _check(not cfg.calibration_consider or cfg.odometry_calibration, "calibration_consider",
@@ -309,6 +330,7 @@ def validate(cfg: SlamConfig, source: str = "") -> None:
                f"expected a finite number > 0, got {val!r}", source)
     for name in ("merge_min_overlap_m", "merge_gap_m", "wheel_slip_std", "shape_noise_std_m",
                  "slope_uncertainty_scale", "loop_closure_gate_chi2", "align_gate_chi2",
+                 "shape_correlation_length_m",
                  "refind_gate_chi2", "refind_max_angle_deg", "coincidence_gate_chi2",
                  "merge_gate_chi2", "point_reflector_extent_m", "wheel_ratio_prior_std",
                  "wheelbase_prior_std",

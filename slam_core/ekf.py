@@ -243,7 +243,7 @@ class PolyEKF:
         H_pose : (k, 3).
         H_c0 : (k,).
         slots : (k,) landmark slot of each row.
-        R : scalar or (k,) measurement noise variances.
+        R : scalar or (k,) measurement noise variances, or (k, k) their covariance.
         gate_chi2 : rows with y_i^2 / S_ii above it are dropped before the update.
 
         Returns
@@ -261,7 +261,10 @@ class PolyEKF:
         HP += H_c0[:, None] * P[cols]
         S = HP[:, :3] @ H_pose.T
         S += HP[:, cols] * H_c0
-        S.ravel()[:: k + 1] += R
+        if np.ndim(R) == 2:  # correlated rows (shape errors shared along a landmark)
+            S += R
+        else:
+            S.ravel()[:: k + 1] += R
         # innovation gate: y_i^2 / S_ii <= chi2 (S of a subset of rows is a sub-block)
         accepted = innovations * innovations <= gate_chi2 * S.diagonal()
         n_accepted = np.count_nonzero(accepted)

@@ -121,6 +121,9 @@ class PolySlam:
         self._sensor_beta = np.array([p[2] for p in cfg.sensor_poses])
         self._quant_var = cfg.metres_per_count**2 / 6.0
         self._R = cfg.range_noise_std_m**2 + cfg.shape_noise_std_m**2
+        #: range rows on one landmark are correlated (a full R per update)
+        self._rows_correlated = cfg.shape_correlation_length_m > 0 or (
+            cfg.slope_uncertainty_scale > 0 and cfg.slope_uncertainty_correlated)
         self._row_index = np.arange(cfg.n_sensors)
         beams = cfg.sensor_beams()
         self._half = [h for h, _ in beams]
@@ -196,7 +199,10 @@ class PolySlam:
                 extend = good[~ok]
                 y, H_pose, H_c0, slots = y[ok], H_pose[ok], H_c0[ok], slots[ok]
             if len(y):
-                accepted = ekf.update(y, H_pose, H_c0, slots, self._R, gate_chi2=cfg.gate_chi2)
+                R = (self._row_noise(slots, origins[good][ok], phis[good][ok],
+                                     z[good][ok] - y, H_c0)
+                     if self._rows_correlated else self._R)
+                accepted = ekf.update(y, H_pose, H_c0, slots, R, gate_chi2=cfg.gate_chi2)
                 rep.updates = int(np.count_nonzero(accepted))
                 rep.gated = len(y) - rep.updates
                 rep.nis, rep.nis_dof = ekf.last_nis, ekf.last_dof
@@ -542,15 +548,40 @@ class PolySlam:
                    t: np.ndarray, H_c0: np.ndarray) -> np.ndarray | float:
         """R of range rows on ``slots`` whose predicted echo is ``t`` along the axis: the
         scalar range + shape variance, plus with ``slope_uncertainty_scale = s`` the
-        slope's: s^2 var(b_1) (w dt/dc0)^2, w = u_hit - xi_ref."""
-        scale = self.config.slope_uncertainty_scale
-        if scale <= 0 or not len(t):
+        slope's: s^2 var(b_1) (w dt/dc0)^2, w = u_hit - xi_ref.  A scalar or (k,) when the
+        rows are independent; (k, k) when rows on one landmark share their shape error
+        (``shape_correlation_length_m``, ``slope_uncertainty_correlated``)."""
+        cfg = self.config
+        scale = cfg.slope_uncertainty_scale
+        corr_len = cfg.shape_correlation_length_m
+        slope_shared = scale > 0 and cfg.slope_uncertainty_correlated
+        if (scale <= 0 and corr_len <= 0) or not len(t):
             return self._R
         lm = self.landmarks
         u = np.where(lm.axis[slots] == 0, origins[:, 0] + t * np.cos(phis),
                      origins[:, 1] + t * np.sin(phis))
-        return self._R + scale * scale * lm.slope_var[slots] * (
-            (u - lm.xi_ref[slots]) * H_c0) ** 2
+        if scale > 0:  # the slope error seen by each row, in metres of range
+            slope_row = scale * np.sqrt(lm.slope_var[slots]) * (u - lm.xi_ref[slots]) * H_c0
+        if corr_len <= 0 and not slope_shared:
+            return self._R + slope_row * slope_row
+        same = slots[:, None] == slots[None, :]
+        if corr_len > 0:
+            # the shape misfit as a displacement of the curve along its normal, std
+            # shape_noise_std_m, shared along the curve; a displacement d moves a row's
+            # range by d sqrt(1 + p'^2) dt/dc0 (= d / sin(incidence))
+            w = u - lm.xi_ref[slots]
+            normal = np.sqrt(1.0 + polyder(lm.shape[slots].T, w) ** 2) * H_c0
+            R = (cfg.shape_noise_std_m ** 2 * np.exp(-np.abs(u[:, None] - u[None, :]) / corr_len)
+                 * np.outer(normal, normal) * same)
+            R.flat[:: len(t) + 1] += cfg.range_noise_std_m ** 2
+        else:
+            R = np.diag(np.full(len(t), self._R))
+        if scale > 0:
+            if slope_shared:
+                R += np.outer(slope_row, slope_row) * same
+            else:
+                R.flat[:: len(t) + 1] += slope_row * slope_row
+        return R
 
     def _slope_variance(self, fit: PolyFit) -> float:
         """var(b_1) of a new or refitted shape: the fit's plus the heading variance of the
@@ -763,7 +794,10 @@ class PolySlam:
             gate = cfg.refind_gate_chi2
         if target is not None:
             if gate > 0:
-                fit = self._refind_update(target, fit, rep, gate)
+                moved = self._refind_update(target, fit, rep, gate)
+                if moved is None and cfg.merge_requires_compatibility:
+                    return  # the offset failed its gate: not one boundary, and not new
+                fit = fit if moved is None else moved
             self._merge_into(target, fit, 1.0 / fit.c0_var, rep)
             return
         if self.landmarks.count >= self.ekf.max_landmarks and \
@@ -872,12 +906,14 @@ class PolySlam:
         return best
 
     def _refind_update(self, slot: int, fit: PolyFit, rep: StepReport,
-                       gate_chi2: float) -> PolyFit:
+                       gate_chi2: float) -> PolyFit | None:
         """Loop closure: the new curve ``fit`` (points taken from the current pose) re-finds
         landmark ``slot``.  Its offset from the landmark at the middle u of their common
         domain is a measurement of c0_slot and the pose: v_fit(u) = v_slot(u) + G (x_est - x),
         G = d v_fit(u) / d pose; y = v_fit(u) - v_slot(u), H = [-G, 1].  Returns the fit moved
-        with the pose correction (its points were taken from the corrected pose)."""
+        with the pose correction (its points were taken from the corrected pose), the fit
+        itself when the curves have different variate axes (no offset row), or None when
+        the row failed the gate."""
         ekf = self.ekf
         row = self._offset_row(slot, fit)
         if row is None:
@@ -887,7 +923,7 @@ class PolySlam:
         accepted = ekf.update(np.array([y]), -G[None, :], np.ones(1), np.array([slot]), R,
                               gate_chi2=gate_chi2)
         if not accepted[0]:
-            return fit
+            return None
         rep.updates += 1
         moved = ekf.pose - before
         return replace(fit, c0=fit.c0 + float(G @ moved))
@@ -1041,7 +1077,9 @@ class PolySlam:
         w_b = 1.0 / max(ekf.P[3 + slot, 3 + slot], 1e-12)
         pts = np.vstack([a, b])
         w = np.concatenate([np.full(len(a), weight), np.full(len(b), w_b)])
-        merged = fit_polynomial(pts, w, cfg.degree, noise_std_m=cfg.range_noise_std_m)
+        # c0's row of P describes the landmark on its own variate axis
+        axis = int(lm.axis[slot]) if cfg.merge_keeps_axis else None
+        merged = fit_polynomial(pts, w, cfg.degree, axis=axis, noise_std_m=cfg.range_noise_std_m)
         self._set_shape(slot, merged)
         rep.merged += 1
 

@@ -257,6 +257,7 @@ def test_replay_config_matches_settings():
     assert cfg.range_noise_std_m == pytest.approx(math.hypot(cr.LASER_NOISE_STD_M, 0.03))
     assert cfg.max_range_m == settings.max_range_m and cfg.eps_cluster == 12
     assert (cfg.association, cfg.update_iterations) == ("mahalanobis", 3)  # REPLAY_ESTIMATOR
+    assert not cfg.reject_behind_confirmed  # a laser hears no multipath echo
     assert cfg.scan_alignment == "map"
     paper = cr.replay_config(settings, np.radians([0.0]), {"association": "euclidean",
                                                            "scan_alignment": "off"})
