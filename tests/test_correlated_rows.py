@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from test_ekf import dense_rows, random_filter
+from test_ekf import random_filter, random_rows, textbook_update
 
 from slam_core.association import Rows, innovation_covariance
 from slam_core.config import SlamConfig
@@ -27,21 +27,13 @@ from slam_core.slam import PolySlam
 def test_update_with_a_full_R_equals_the_dense_textbook(seed, n, k):
     rng = np.random.default_rng(seed)
     ekf = random_filter(rng, n)
-    slots = rng.integers(0, n, size=k)
-    H_pose, H_c0 = rng.normal(size=(k, 3)), rng.normal(size=k)
-    y = rng.normal(size=k) * 0.05
+    slots, H_pose, H_c0, y = random_rows(rng, n, k)
     A = rng.normal(size=(k, k)) * 0.02
     R = A @ A.T + 1e-4 * np.eye(k)
-    H = dense_rows(ekf, H_pose, H_c0, slots)
-    P, x = ekf.P.copy(), ekf.x.copy()
-    S = H @ P @ H.T + R
-    K = P @ H.T @ np.linalg.inv(S)
-    x_ref = x + K @ y
-    x_ref[2] = (x_ref[2] + math.pi) % (2 * math.pi) - math.pi
-    P_ref = (np.eye(ekf.dim) - K @ H) @ P
+    x_ref, P_ref, S = textbook_update(ekf, y, H_pose, H_c0, slots, R)
     # the association's S of the same rows is the update's
     rows = Rows(y, H_pose, H_c0, slots, R)
-    np.testing.assert_allclose(innovation_covariance(rows, P), S, atol=1e-12)
+    np.testing.assert_allclose(innovation_covariance(rows, ekf.P), S, atol=1e-12)
     sub = rows.take(np.arange(k)[::2])
     np.testing.assert_array_equal(sub.R, R[::2, ::2])
     assert ekf.update(y, H_pose, H_c0, slots, R).all()

@@ -27,23 +27,33 @@ def dense_rows(ekf, H_pose, H_c0, slots):
     return H
 
 
+def random_rows(rng: np.random.Generator, n: int, k: int):
+    """k random sparse rows on n landmarks: ``(slots, H_pose, H_c0, y)``."""
+    slots = rng.integers(0, n, size=k)
+    H_pose, H_c0 = rng.normal(size=(k, 3)), rng.normal(size=k)
+    return slots, H_pose, H_c0, rng.normal(size=k) * 0.05
+
+
+def textbook_update(ekf, y, H_pose, H_c0, slots, R_matrix):
+    """The dense textbook update of ``ekf``'s state: S = H P H' + R, K = P H' S^-1,
+    x += K y, P = (I - K H) P.  Returns ``(x, P, S)``; ``ekf`` is not changed."""
+    H = dense_rows(ekf, H_pose, H_c0, slots)
+    P, x = ekf.P.copy(), ekf.x.copy()
+    S = H @ P @ H.T + R_matrix
+    K = P @ H.T @ np.linalg.inv(S)
+    x_ref = x + K @ y
+    x_ref[2] = (x_ref[2] + math.pi) % (2 * math.pi) - math.pi
+    return x_ref, (np.eye(ekf.dim) - K @ H) @ P, S
+
+
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 2**20), n=st.integers(1, 30), k=st.integers(1, 5))
 def test_sparse_update_equals_dense_textbook(seed, n, k):
     rng = np.random.default_rng(seed)
     ekf = random_filter(rng, n)
-    slots = rng.integers(0, n, size=k)
-    H_pose, H_c0 = rng.normal(size=(k, 3)), rng.normal(size=k)
-    y = rng.normal(size=k) * 0.05
+    slots, H_pose, H_c0, y = random_rows(rng, n, k)
     R = 0.02**2
-    H = dense_rows(ekf, H_pose, H_c0, slots)
-    P, x = ekf.P.copy(), ekf.x.copy()
-    # textbook: S = H P H' + R, K = P H' S^-1, x += K y, P = (I - K H) P
-    S = H @ P @ H.T + R * np.eye(k)
-    K = P @ H.T @ np.linalg.inv(S)
-    x_ref = x + K @ y
-    x_ref[2] = (x_ref[2] + math.pi) % (2 * math.pi) - math.pi
-    P_ref = (np.eye(ekf.dim) - K @ H) @ P
+    x_ref, P_ref, _ = textbook_update(ekf, y, H_pose, H_c0, slots, R * np.eye(k))
     accepted = ekf.update(y, H_pose, H_c0, slots, R)
     assert accepted.all()
     np.testing.assert_allclose(ekf.x, x_ref, atol=1e-10)
