@@ -93,6 +93,8 @@ emulator (R, G1..G5, N, D; load 4): 14.2 voluntary context switches per cycle wi
 margin, 9.0 with this one (8 is one per command), 8.9 with x 1.2 + 0.3 ms at 3.6 ms more
 wall time per cycle."""
 
+_EVERY_PERIOD = (("R", ()), ("N", ()), *(("G", (sensor,)) for sensor in range(1, 6)))
+
 #: pyserial URL schemes served by polyslam's own handler packages, imported on first use.
 URL_HANDLERS = {"k3emu": "mock_hw.urlhandler"}
 
@@ -192,6 +194,9 @@ class Khepera3:
         # as long as the rest of it takes on the wire instead of waking for every byte
         self._selectable = os.name == "posix" and isinstance(self._port, serial.Serial)
         self._byte_s = 10 / self.settings.baudrate
+        self._requests = {(letter, args): protocol.encode_request(letter, *args)
+                          for letter, args in _EVERY_PERIOD}
+        """The request lines of the sensor reads made every period, encoded once."""
         self._reply_bytes: dict[str, int] = {}
         """Length of the last reply to each command letter (bytes, with the terminator)."""
         port_clock = getattr(self._port, "clock", None)
@@ -333,7 +338,7 @@ class Khepera3:
     # ------------------------------------------------------------------ the exchange
     def _call(self, letter: str, args: tuple[int, ...], parse: Callable[[bytes], T],
               timeout_s: float | None) -> T:
-        request = protocol.encode_request(letter, *args)
+        request = self._requests.get((letter, args)) or protocol.encode_request(letter, *args)
         timeout = self.settings.timeout_s if timeout_s is None else timeout_s
         if not (math.isfinite(timeout) and timeout > 0):
             raise KheperaArgumentError(f"timeout_s must be finite and > 0, got {timeout_s!r}")

@@ -22,7 +22,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from drivers.errors import KheperaArgumentError, KheperaCommandRejected, KheperaProtocolError
-from drivers.units import FirmwareVersion, UnitFactors, ir_distance_from_raw
+from drivers.units import FirmwareVersion, UnitFactors, ir_distances_from_raw
 
 #: Longest request the firmware reads before its terminator (kh3server: 83-byte buffer).
 MAX_REQUEST_CHARS = 82
@@ -342,6 +342,11 @@ def parse_ultrasound(line: bytes, sensor: int) -> UltrasoundReading:
     """``g,<n>,(<dist_cm>,<ampl>,<time>)x5,<noise>``; only the first ``n`` slots are echoes."""
     values = list(map(int, split_reply(line, "G")))  # all -?digits: int() cannot fail
     count = values[0]
+    if 0 <= min(values) and max(values) <= 0xFFFF and count <= N_ULTRASOUND:
+        # every field within its range (u16 is inside i32): the usual reply, no field checks
+        return UltrasoundReading(sensor, tuple(
+            Echo(values[1 + 3 * i] / 100.0, values[2 + 3 * i], values[3 + 3 * i])
+            for i in range(count)), values[-1])
     _in_range(values[:1], 0, N_ULTRASOUND, line)
     echoes = []
     for i in range(count):
@@ -360,7 +365,7 @@ def parse_proximity(line: bytes) -> ProximityReading:
     fields = split_reply(line, "N")
     raw = _ints(fields[:N_IR], *_U16, line)
     (stamp,) = _ints(fields[N_IR:], *_U32, line)
-    return ProximityReading(raw, tuple(ir_distance_from_raw(r) for r in raw[:N_IR_RANGE]), stamp)
+    return ProximityReading(raw, ir_distances_from_raw(raw[:N_IR_RANGE]), stamp)
 
 
 def parse_ambient(line: bytes) -> AmbientReading:

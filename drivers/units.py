@@ -21,6 +21,7 @@ IR proximity: raw value versus distance to a white obstacle is the piecewise-lin
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -128,6 +129,10 @@ def ir_raw_from_distance(distance_m: float) -> float:
     return float(np.interp(distance_m, _IR_DIST, _IR_RAW))
 
 
+_IR_RAW_UP = np.ascontiguousarray(_IR_RAW[::-1])
+_IR_DIST_BY_RAW_UP = np.ascontiguousarray(_IR_DIST[::-1])
+
+
 def ir_distance_from_raw(raw: float) -> float:
     """Distance (m) to a white obstacle from a raw IR proximity value.
 
@@ -136,4 +141,10 @@ def ir_distance_from_raw(raw: float) -> float:
     """
     if raw < IR_RAW_MIN:
         return math.inf
-    return float(np.interp(raw, _IR_RAW[::-1], _IR_DIST[::-1]))
+    return float(np.interp(raw, _IR_RAW_UP, _IR_DIST_BY_RAW_UP))
+
+
+def ir_distances_from_raw(raws: Sequence[int]) -> tuple[float, ...]:
+    """:func:`ir_distance_from_raw` of each of ``raws`` (one interpolation for all)."""
+    dists = np.interp(raws, _IR_RAW_UP, _IR_DIST_BY_RAW_UP).tolist()
+    return tuple(math.inf if r < IR_RAW_MIN else d for r, d in zip(raws, dists, strict=True))

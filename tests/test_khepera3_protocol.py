@@ -329,6 +329,11 @@ def test_ir_calibration_round_trip(distance):
     assert units.ir_distance_from_raw(raw) == pytest.approx(distance, abs=1e-9)
 
 
+@given(st.lists(st.integers(0, 4095), min_size=1, max_size=11))
+def test_all_ir_distances_at_once_are_each_ones(raws):
+    assert units.ir_distances_from_raw(raws) == tuple(map(units.ir_distance_from_raw, raws))
+
+
 def test_ir_calibration_ends():
     assert units.ir_distance_from_raw(4095) == 0.0
     assert units.ir_distance_from_raw(6) == math.inf
