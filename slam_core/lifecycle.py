@@ -70,17 +70,49 @@ def _ray_crossings(store: LandmarkStore, c0: np.ndarray, slots: np.ndarray,
     for pi, ri in zip(*near.nonzero(), strict=True):
         q = int(slots[pi])
         o1, o2 = origins[ri].tolist()
-        c, s = math.cos(phis[ri]), math.sin(phis[ri])
-        t_probe = float(ranges_m[ri]) - margin_m
-        coeffs, (lo, hi) = store.shape[q].tolist(), store.domain[q].tolist()
-        xi_ref, cq = float(store.xi_ref[q]), float(c0[q])
-        if store.axis[q] == 0:
-            hit = ray_hit(xi_ref, coeffs, cq, lo, hi, o1, o2, c, s, t_probe)
-        else:
-            hit = ray_hit(xi_ref, coeffs, cq, lo, hi, o2, o1, s, c, t_probe)
-        if hit is not None and hit[0] < t_probe:
+        if _crosses_before(store, c0, q, o1, o2, math.cos(phis[ri]), math.sin(phis[ri]),
+                           float(ranges_m[ri]) - margin_m):
             crossings.append((q, int(ri)))
     return crossings
+
+
+def _crosses_before(store: LandmarkStore, c0: np.ndarray, q: int, o1: float, o2: float,
+                    c: float, s: float, t_probe: float) -> bool:
+    """The ray ``(o1, o2) + t (c, s)`` meets landmark ``q`` at some t < ``t_probe``."""
+    coeffs, (lo, hi) = store.shape[q].tolist(), store.domain[q].tolist()
+    xi_ref, cq = float(store.xi_ref[q]), float(c0[q])
+    if store.axis[q] == 0:
+        hit = ray_hit(xi_ref, coeffs, cq, lo, hi, o1, o2, c, s, t_probe)
+    else:
+        hit = ray_hit(xi_ref, coeffs, cq, lo, hi, o2, o1, s, c, t_probe)
+    return hit is not None and hit[0] < t_probe
+
+
+def behind_candidates(store: LandmarkStore, c0: np.ndarray, candidates: list[list[int]],
+                      origins: list[list[float]], phis: list[float], ranges_m: list[float],
+                      margin_m: float, boxes: np.ndarray) -> list[bool]:
+    """:func:`behind_confirmed` for a few readings whose possible occluders are known:
+    reading i can only be occluded by the landmarks in ``candidates[i]`` (opaque ones,
+    not its own; e.g. those whose bounding circle meets its sensor's cone).  The same
+    box test and ray solve per pair as :func:`_ray_crossings`, in plain floats: for the
+    two or three readings of a step the array set-up was most of the time."""
+    behind = []
+    for cands, (o1, o2), phi, z in zip(candidates, origins, phis, ranges_m, strict=True):
+        hit = False
+        if cands and z > margin_m:
+            c, s = math.cos(phi), math.sin(phi)
+            reach = max(z - margin_m, 0.0)
+            e1, e2 = o1 + reach * c, o2 + reach * s
+            lo1, hi1 = min(o1, e1), max(o1, e1)
+            lo2, hi2 = min(o2, e2), max(o2, e2)
+            for q in cands:
+                b = boxes[q].tolist()
+                if (b[0] <= hi1 and b[2] >= lo1 and b[1] <= hi2 and b[3] >= lo2
+                        and _crosses_before(store, c0, q, o1, o2, c, s, z - margin_m)):
+                    hit = True
+                    break
+        behind.append(hit)
+    return behind
 
 
 def record_free_space(store: LandmarkStore, c0: np.ndarray, origins: np.ndarray,
@@ -154,5 +186,5 @@ def slots_to_remove(store: LandmarkStore, step: int, max_age_steps: int,
     return sorted(drop.nonzero()[0].tolist(), reverse=True)
 
 
-__all__ = ["behind_confirmed", "record_free_space", "record_occluded", "record_support",
+__all__ = ["behind_candidates", "behind_confirmed", "record_free_space", "record_occluded", "record_support",
            "slots_to_remove"]

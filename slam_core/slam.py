@@ -445,17 +445,30 @@ class PolySlam:
         """The rows (candidate i: reading ``beam[i]`` on landmark ``slot[i]``) whose reading
         does not come from behind another confirmed landmark; the others count against
         their landmark (lifecycle.record_occluded)."""
-        r = np.array(rows)
-        b = beam[r]
-        behind = lifecycle.behind_confirmed(self.landmarks, self.ekf.c0, origins[b], phis[b],
-                                            z[b], self.config.free_space_margin_m,
-                                            explained_by=slot[r],
-                                            not_opaque=self._doubted_received(), boxes=box)
-        if not behind.any():
+        lm = self.landmarks
+        opaque = lm.confirmed[:lm.count].copy()
+        doubted = self._doubted_received()
+        if doubted is not None:
+            opaque &= ~doubted
+        # a landmark the axis ray crosses has its bounding circle in the sensor's cone: it
+        # is among that reading's candidates (beam, slot)
+        beams, slots, opaque_l = beam.tolist(), slot.tolist(), opaque.tolist()
+        in_cone: dict[int, list[int]] = {}
+        for bi, q in zip(beams, slots, strict=True):
+            if opaque_l[q]:
+                in_cone.setdefault(bi, []).append(q)
+        b = [beams[i] for i in rows]
+        behind = lifecycle.behind_candidates(
+            lm, self.ekf.c0, [[q for q in in_cone.get(bi, ()) if q != slots[i]]
+                              for bi, i in zip(b, rows, strict=True)],
+            origins[b].tolist(), phis[b].tolist(), z[b].tolist(),
+            self.config.free_space_margin_m, box)
+        if not any(behind):
             return rows
-        rep.behind_wall += int(np.count_nonzero(behind))
-        lifecycle.record_occluded(self.landmarks, slot[r[behind]], self.step_count)
-        return r[~behind].tolist()
+        rep.behind_wall += sum(behind)
+        lifecycle.record_occluded(self.landmarks, np.array(
+            [slots[i] for i, hit in zip(rows, behind, strict=True) if hit]), self.step_count)
+        return [i for i, hit in zip(rows, behind, strict=True) if not hit]
 
     def _remove_seen_through_walls(self, rep: StepReport) -> None:
         """With ``reject_behind_confirmed``, every OCCLUSION_CHECK_EVERY steps: remove each
@@ -469,24 +482,26 @@ class PolySlam:
         lm, ekf = self.landmarks, self.ekf
         n = lm.count
         tested = lm.ids[:n][np.isfinite(lm.seen_from[:n, 0])].tolist()
-        if not tested:
-            return
-        boxes, doubted = lm.bounding_boxes(ekf.c0), self._doubted_received()
-        for lid in tested:
-            slot = self._slot_of(lid)
-            if slot is None:
-                continue
-            eye = lm.seen_from[slot]
-            d = lm.curve_points(slot, ekf.x[3 + slot], 5)[1:4] - eye
+        while tested:  # all lines of sight in one test; again after each removal
+            slots = [q for q in map(self._slot_of, tested) if q is not None]
+            if not slots:
+                return
+            eyes = lm.seen_from[slots]
+            d = np.stack([lm.curve_points(q, ekf.x[3 + q], 5)[1:4] for q in slots]) \
+                - eyes[:, None]                                            # (m, 3, 2)
             behind = lifecycle.behind_confirmed(
-                lm, ekf.c0, np.repeat(eye[None], 3, 0), np.arctan2(d[:, 1], d[:, 0]),
-                np.hypot(d[:, 0], d[:, 1]), self.config.free_space_margin_m,
-                explained_by=np.full(3, slot), not_opaque=doubted, boxes=boxes)
-            if np.count_nonzero(behind) >= 2:
-                self._forget(slot)
-                rep.removed += 1
-                # the last landmark moved into the slot: slot-indexed arrays anew
-                boxes, doubted = lm.bounding_boxes(ekf.c0), self._doubted_received()
+                lm, ekf.c0, np.repeat(eyes, 3, 0), np.arctan2(d[..., 1], d[..., 0]).ravel(),
+                np.hypot(d[..., 0], d[..., 1]).ravel(), self.config.free_space_margin_m,
+                explained_by=np.repeat(slots, 3), not_opaque=self._doubted_received(),
+                boxes=lm.bounding_boxes(ekf.c0))
+            hidden = (np.count_nonzero(behind.reshape(-1, 3), axis=1) >= 2).nonzero()[0]
+            if not len(hidden):
+                return
+            first = int(hidden[0])
+            # the last landmark moves into the slot: the rest are tested anew
+            tested = [int(lm.ids[q]) for q in slots[first + 1:]]
+            self._forget(slots[first])
+            rep.removed += 1
 
     def _forget(self, slot: int) -> None:
         """Remove landmark ``slot`` from the state and the store, with what is kept of it

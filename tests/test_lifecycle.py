@@ -226,6 +226,42 @@ def test_readings_from_behind_a_confirmed_wall_are_flagged_but_not_its_own():
     assert mine.tolist() == [False, False, False]
 
 
+def test_the_few_reading_occlusion_test_agrees_with_the_array_one():
+    """behind_candidates (plain floats, occluders given) flags the readings that
+    behind_confirmed flags when each reading's candidates are all opaque landmarks but its
+    own: curved and straight landmarks, rays drawn around them (fixed seed)."""
+    rng = np.random.default_rng(5)
+    flagged = 0
+    for _ in range(40):
+        slam = PolySlam(SlamConfig())
+        for _ in range(6):
+            centre, angle = rng.uniform(-2, 2, 2), rng.uniform(0, math.pi)
+            t = np.linspace(-0.6, 0.6, 11)
+            bend = rng.uniform(-0.4, 0.4) * t ** 2 + rng.uniform(-0.3, 0.3) * t ** 3
+            pts = centre + np.outer(t, [math.cos(angle), math.sin(angle)]) \
+                + np.outer(bend, [-math.sin(angle), math.cos(angle)])
+            slam._insert(fit_polynomial(pts, np.ones(11), slam.config.degree),
+                         StepReport(step=0))
+        lm, c0 = slam.landmarks, slam.ekf.c0
+        n = lm.count
+        lm.confirmed[:n] = rng.random(n) < 0.7
+        boxes = lm.bounding_boxes(c0)
+        k = 12
+        origins = rng.uniform(-3, 3, (k, 2))
+        phis = rng.uniform(-math.pi, math.pi, k)
+        ranges = rng.uniform(0.05, 5.0, k)
+        own = rng.integers(-1, n, k)
+        expected = lifecycle.behind_confirmed(lm, c0, origins, phis, ranges, 0.05,
+                                              explained_by=own, boxes=boxes)
+        candidates = [[q for q in range(n) if lm.confirmed[q] and q != own[i]]
+                      for i in range(k)]
+        got = lifecycle.behind_candidates(lm, c0, candidates, origins.tolist(),
+                                          phis.tolist(), ranges.tolist(), 0.05, boxes)
+        assert got == expected.tolist()
+        flagged += int(expected.sum())
+    assert flagged > 20  # the case is exercised, not only "nothing behind"
+
+
 def test_where_a_landmark_was_seen_from_survives_a_snapshot():
     """A restored filter removes the same phantom as one that never stopped (the daemon
     resumes from snapshots, and its step log's replay must give the same map)."""
