@@ -11,6 +11,9 @@ import numpy as np
 
 from slam_core.polynomial import horner, polyval, sample_curve
 
+_QUARTERS = np.array([[1.0], [2.0], [3.0]])
+"""Indices 1..3 of a 5-point ``np.linspace`` (y = i step + start), for sight_points."""
+
 
 class LandmarkStore:
     def __init__(self, max_landmarks: int, degree: int, eps_bad: int) -> None:
@@ -142,6 +145,16 @@ class LandmarkStore:
         np.maximum.reduce(X1, axis=0, out=box[:, 2])
         np.maximum.reduce(X2, axis=0, out=box[:, 3])
         return box
+
+    def sight_points(self, slots: list[int], c0: np.ndarray) -> np.ndarray:
+        """(m, 3, 2) the points at 1/4, 1/2 and 3/4 of each landmark's domain: the middle
+        three of ``curve_points(slot, c0[slot], 5)``, the same floats, for all at once."""
+        dom = self.domain[slots]
+        step = (dom[:, 1] - dom[:, 0]) / 4.0
+        U = _QUARTERS * step + dom[:, 0]                                    # (3, m)
+        V = polyval(self.shape[slots].T, c0[slots], U - self.xi_ref[slots])
+        axis = self.axis[slots].astype(bool)
+        return np.stack([np.where(axis, V, U), np.where(axis, U, V)], 2).transpose(1, 0, 2)
 
     def curve_points(self, slot: int, c0: float, n: int) -> np.ndarray:
         return sample_curve(int(self.axis[slot]), float(self.xi_ref[slot]), self.shape[slot],

@@ -487,8 +487,7 @@ class PolySlam:
             if not slots:
                 return
             eyes = lm.seen_from[slots]
-            d = np.stack([lm.curve_points(q, ekf.x[3 + q], 5)[1:4] for q in slots]) \
-                - eyes[:, None]                                            # (m, 3, 2)
+            d = lm.sight_points(slots, ekf.c0) - eyes[:, None]            # (m, 3, 2)
             behind = lifecycle.behind_confirmed(
                 lm, ekf.c0, np.repeat(eyes, 3, 0), np.arctan2(d[..., 1], d[..., 0]).ravel(),
                 np.hypot(d[..., 0], d[..., 1]).ravel(), self.config.free_space_margin_m,

@@ -262,6 +262,24 @@ def test_the_few_reading_occlusion_test_agrees_with_the_array_one():
     assert flagged > 20  # the case is exercised, not only "nothing behind"
 
 
+def test_the_lines_of_sight_end_where_curve_points_puts_them():
+    """sight_points (all landmarks at once) gives the middle three of each landmark's
+    five curve_points, to the bit: the wall check's decisions do not depend on it."""
+    rng = np.random.default_rng(8)
+    slam = PolySlam(SlamConfig())
+    for _ in range(8):
+        angle = rng.uniform(0, math.pi)
+        t = np.linspace(-rng.uniform(0.1, 1.0), rng.uniform(0.1, 1.0), 11)
+        pts = rng.uniform(-2, 2, 2) + np.outer(t, [math.cos(angle), math.sin(angle)]) \
+            + np.outer(rng.uniform(-0.3, 0.3) * t ** 2, [-math.sin(angle), math.cos(angle)])
+        slam._insert(fit_polynomial(pts, np.ones(11), slam.config.degree), StepReport(step=0))
+    lm, c0 = slam.landmarks, slam.ekf.c0
+    slots = list(range(lm.count))[::-1]  # any order
+    assert len(slots) >= 4 and {int(lm.axis[q]) for q in slots} == {0, 1}  # both axes
+    expected = np.stack([lm.curve_points(q, slam.ekf.x[3 + q], 5)[1:4] for q in slots])
+    assert np.array_equal(lm.sight_points(slots, c0), expected)
+
+
 def test_where_a_landmark_was_seen_from_survives_a_snapshot():
     """A restored filter removes the same phantom as one that never stopped (the daemon
     resumes from snapshots, and its step log's replay must give the same map)."""
