@@ -13,10 +13,11 @@ from firmware_bridge.cli_args import STDOUT, add_json_option, positive_float, wr
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "status", help="show a running robot's pose, map, loop timing and link counters",
-        description="Read the status file that `polyslam run` rewrites every period "
-                    "(<state dir>/status.json) and summarise it.  Exit status 0 when the "
-                    "daemon is running and updated it within 3 periods (at least 5 s), 1 "
-                    "otherwise, 2 when there is no readable status file.")
+        description="Read the status file that `polyslam run` rewrites when its state "
+                    "changes and every [state] status_interval_s (<state dir>/status.json) "
+                    "and summarise it.  Exit status 0 when the daemon is running and "
+                    "updated it within 3 periods or one period and twice the interval "
+                    "(at least 5 s), 1 otherwise, 2 when there is no readable status file.")
     where = p.add_mutually_exclusive_group(required=True)
     where.add_argument("--state-dir", metavar="DIR", type=Path,
                        help="the daemon's state directory (systemd: /var/lib/polyslam/<id>)")
