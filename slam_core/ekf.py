@@ -283,11 +283,11 @@ class PolyEKF:
         # P <- P - (H P)^T K^T, the product into preallocated storage
         scratch = self._PP_buf[: n * n].reshape(n, n)
         np.matmul(HP.T, KT, out=scratch)
-        if self.calibration_consider:
+        cal = self.considered
+        if cal is not None:
             # Schmidt: zero gain on the considered states.  The other states' gain and the
             # cross-covariance terms are the optimal ones; only the considered block of the
             # covariance and their estimate stay as they were.
-            cal = slice(n - self.n_calibration, n)
             dx[cal] = 0.0
             scratch[cal, cal] = 0.0
         x += dx

@@ -23,8 +23,9 @@ WHEELBASE_M = 0.0884
 CAL_STD = (0.002, 0.01, 0.005)
 
 
-def calibrated_filter(rng: np.random.Generator, n: int) -> PolyEKF:
-    ekf = PolyEKF(20, rng.normal(size=3), np.diag([0.01, 0.01, 0.001]), CAL_STD)
+def calibrated_filter(rng: np.random.Generator, n: int, consider: bool = False) -> PolyEKF:
+    ekf = PolyEKF(20, rng.normal(size=3), np.diag([0.01, 0.01, 0.001]), CAL_STD,
+                  calibration_consider=consider)
     for _ in range(n):
         ekf.add_landmark(rng.normal(), rng.normal(size=3) * 0.3, 0.02)
     A = rng.normal(size=(ekf.dim, ekf.dim)) * 0.05
@@ -160,12 +161,7 @@ def schmidt_reference(x: np.ndarray, P: np.ndarray, H: np.ndarray, y: np.ndarray
 @given(seed=st.integers(0, 2**20), n=st.integers(1, 6), k=st.integers(1, 5))
 def test_considered_calibration_is_the_schmidt_update(seed, n, k):
     rng = np.random.default_rng(seed)
-    ekf = PolyEKF(20, rng.normal(size=3), np.diag([0.01, 0.01, 0.001]), CAL_STD,
-                  calibration_consider=True)
-    for _ in range(n):
-        ekf.add_landmark(rng.normal(), rng.normal(size=3) * 0.3, 0.02)
-    A = rng.normal(size=(ekf.dim, ekf.dim)) * 0.05
-    ekf.P[:, :] = A @ A.T + np.eye(ekf.dim) * 0.01
+    ekf = calibrated_filter(rng, n, consider=True)
     ekf.x[2] = 0.3  # away from the wrap
     x, P = ekf.x.copy(), ekf.P.copy()
     H_pose, H_c0 = rng.normal(size=(k, 3)), rng.normal(size=k)
