@@ -39,6 +39,7 @@ import dataclasses
 import json
 import struct
 from collections.abc import Mapping
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -445,6 +446,17 @@ def state_digest(plain: Mapping[str, np.ndarray]) -> str:
     return h.hexdigest()
 
 
+#: Filter parameters whose value before they existed is not their default now.  A snapshot
+#: written by an earlier polyslam lacks the parameters added since; it ran with the behaviour
+#: they replaced, which is their default (new behaviour enters as an option that is off)
+#: unless a default was changed later: then that older value is listed here.
+#: ``tests/data/slam_config_defaults.json`` holds every default, so that a test fails when a
+#: parameter is added or a default changes without a look at this table.
+VALUE_BEFORE_PARAMETER: Mapping[str, Any] = MappingProxyType({
+    "reject_behind_confirmed": False,  # added off (d8502c1), the default since fd424ee
+})
+
+
 def config_to_plain(config: SlamConfig) -> dict[str, Any]:
     """The configuration as JSON-ready values (SI units, radians; tuples become lists)."""
     def plain(value: Any) -> Any:
@@ -455,7 +467,9 @@ def config_to_plain(config: SlamConfig) -> dict[str, Any]:
 
 
 def config_from_plain(values: Mapping[str, Any]) -> SlamConfig:
-    """Inverse of :func:`config_to_plain`; raises :class:`SnapshotError`."""
+    """Inverse of :func:`config_to_plain`; raises :class:`SnapshotError`.  A parameter
+    ``values`` lacks (saved by an earlier polyslam) takes its value from before it existed
+    (:data:`VALUE_BEFORE_PARAMETER`, else its default)."""
     def frozen(value: Any) -> Any:
         if isinstance(value, list):
             return tuple(frozen(v) for v in value)
@@ -465,9 +479,33 @@ def config_from_plain(values: Mapping[str, Any]) -> SlamConfig:
     if unknown:
         raise SnapshotError(f"slam configuration: unknown field {unknown[0]!r}")
     try:
-        return SlamConfig(**{k: frozen(v) for k, v in values.items()})
+        return SlamConfig(**{**VALUE_BEFORE_PARAMETER,
+                             **{k: frozen(v) for k, v in values.items()}})
     except (TypeError, ValueError) as err:  # ConfigError is a ValueError
         raise SnapshotError(f"slam configuration: {err}") from err
+
+
+def config_changes(saved: Any, config: SlamConfig) -> list[tuple[str, Any, Any]]:
+    """``(parameter, saved value, value now)`` wherever a state saved under the configuration
+    ``saved`` (:func:`config_to_plain` of it, as a snapshot's meta holds it) would continue
+    under other rules with ``config``; empty when it can continue as it was.
+
+    A parameter ``saved`` lacks was added by a later polyslam: it counts as its value before
+    it existed (:data:`VALUE_BEFORE_PARAMETER`, else its default), so a software update that
+    adds an option keeps the robot's map.  A parameter this polyslam does not know (saved
+    by another version) is a change; the "value" of a parameter one side lacks is ``None``.
+    A ``saved`` that is not a dict of parameters gives the single change ``("slam", saved,
+    None)``."""
+    if not isinstance(saved, Mapping):
+        return [("slam", saved, None)]
+    now = config_to_plain(config)
+    defaults = {f.name: f.default for f in dataclasses.fields(SlamConfig)}
+    before = config_to_plain(SlamConfig(**{**defaults, **VALUE_BEFORE_PARAMETER}))
+    changes = [(key, saved[key], None) for key in sorted(set(saved) - set(now))]
+    for key in sorted(now):
+        if (saved[key] if key in saved else before[key]) != now[key]:
+            changes.append((key, saved.get(key), now[key]))
+    return changes
 
 
 def config_fingerprint(config: SlamConfig) -> str:
@@ -568,11 +606,13 @@ def restore(data: bytes, config: SlamConfig) -> tuple[PolySlam, dict[str, Any]]:
     """Inverse of :func:`snapshot_bytes`: the filter and its meta.
 
     Besides :func:`decode`'s checks: the configuration fingerprint must match ``config``
-    and the restored state must have the digest recorded in the meta.
+    (or the meta's ``slam`` configuration differ from it only by parameters added since, at
+    their earlier behaviour: :func:`config_changes`) and the restored state must have the
+    digest recorded in the meta.
     """
     arrays, meta = decode(data)
     fingerprint = config_fingerprint(config)
-    if meta.get("fingerprint") != fingerprint:
+    if meta.get("fingerprint") != fingerprint and config_changes(meta.get("slam"), config):
         raise SnapshotError(f"made with another filter configuration (fingerprint "
                             f"{meta.get('fingerprint')}, this configuration {fingerprint})")
     if state_digest(arrays) != meta.get("digest"):
@@ -581,7 +621,7 @@ def restore(data: bytes, config: SlamConfig) -> tuple[PolySlam, dict[str, Any]]:
 
 
 __all__ = ["FORMAT_VERSION", "MAGIC", "PROVENANCE_KEYS", "READABLE_VERSIONS", "SnapshotError",
-           "check_meta", "config_fingerprint", "config_from_plain", "config_to_plain", "decode",
-           "encode", "max_snapshot_bytes",
+           "VALUE_BEFORE_PARAMETER", "check_meta", "config_changes", "config_fingerprint",
+           "config_from_plain", "config_to_plain", "decode", "encode", "max_snapshot_bytes",
            "provenance_to_plain", "restore", "slam_from_plain", "slam_to_plain", "snapshot_bytes",
            "state_digest"]

@@ -5,8 +5,11 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import hashlib
+import json
 import os
 import struct
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -148,6 +151,11 @@ def test_plain_data_is_validated_before_anything_is_built(mid_run):
 def test_config_fingerprint_and_plain_round_trip():
     cfg = SlamConfig()
     assert snapshot.config_from_plain(snapshot.config_to_plain(cfg)) == cfg
+    # a configuration saved before a parameter existed ran with the behaviour from before it
+    older = {k: v for k, v in snapshot.config_to_plain(cfg).items()
+             if k not in ("reject_behind_confirmed", "echo_placement_iterations")}
+    assert snapshot.config_from_plain(older) == dataclasses.replace(
+        cfg, reject_behind_confirmed=False)
     assert snapshot.config_fingerprint(cfg) == snapshot.config_fingerprint(SlamConfig())
     for change in ({"max_landmarks": 64}, {"range_noise_std_m": 0.021},
                    {"sensor_poses": cfg.sensor_poses[:4]}):
@@ -202,6 +210,93 @@ def test_foreign_or_damaged_snapshot_is_refused_and_kept(tmp_path, case, on_bad)
         assert len(moved) == 1 and moved[0].read_bytes() == before
         assert not path.exists()
     store.close()
+
+
+def _as_written_by_an_earlier_polyslam(path, *, drop=(), add=None) -> None:
+    """Rewrite the snapshot at ``path`` as a polyslam that lacked the parameters ``drop``
+    (or had the extra ones ``add``) would have written it: its meta's configuration without
+    them, the fingerprint of that configuration."""
+    arrays, meta = snapshot.decode(path.read_bytes())
+    saved = {k: v for k, v in meta["slam"].items() if k not in drop} | (add or {})
+    text = json.dumps(saved, sort_keys=True, allow_nan=False)
+    meta.update(slam=saved, fingerprint=hashlib.sha256(text.encode()).hexdigest()[:16])
+    path.write_bytes(snapshot.encode(arrays, meta))
+
+
+def test_a_software_update_that_adds_a_parameter_keeps_the_map(tmp_path, mid_run, caplog):
+    slam, _ = mid_run
+    writer = _store(tmp_path, cfg=slam.config)
+    writer.save(slam, {"step": slam.step_count})
+    writer.close()
+    path = tmp_path / "snapshot.bin"
+    # parameters added off (their default is the behaviour from before them)
+    _as_written_by_an_earlier_polyslam(path, drop=("echo_placement_iterations",
+                                                   "calibration_consider"))
+    assert snapshot.decode(path.read_bytes())[1]["fingerprint"] != \
+        snapshot.config_fingerprint(slam.config)
+    store = _store(tmp_path, cfg=slam.config)
+    with caplog.at_level("INFO", logger=state_mod.__name__):
+        loaded, _ = store.load()
+    _state_equal(loaded, slam)
+    assert "calibration_consider, echo_placement_iterations" in caplog.text
+    restored, _ = snapshot.restore(path.read_bytes(), slam.config)
+    _state_equal(restored, slam)
+    store.close()
+
+
+@pytest.mark.parametrize("case", ["a default changed since", "set away from its default",
+                                  "unknown here", "not a configuration"])
+def test_a_snapshot_that_ran_under_other_rules_is_still_refused(tmp_path, mid_run, case):
+    slam, _ = mid_run
+    cfg = slam.config
+    writer = _store(tmp_path, cfg=cfg)
+    writer.save(slam, {"step": slam.step_count})
+    writer.close()
+    path = tmp_path / "snapshot.bin"
+    if case == "a default changed since":
+        # reject_behind_confirmed entered off and became the default later: a snapshot
+        # without it ran with the walls transparent
+        assert cfg.reject_behind_confirmed
+        _as_written_by_an_earlier_polyslam(path, drop=("reject_behind_confirmed",))
+        reason = "reject_behind_confirmed: \\(none\\) -> True"
+    elif case == "set away from its default":
+        cfg = dataclasses.replace(cfg, echo_placement_iterations=3)
+        _as_written_by_an_earlier_polyslam(path, drop=("echo_placement_iterations",))
+        reason = "echo_placement_iterations: \\(none\\) -> 3"
+    elif case == "unknown here":
+        _as_written_by_an_earlier_polyslam(path, add={"sonar_magic": 1.0})
+        reason = "sonar_magic: 1.0 -> \\(none\\)"
+    else:
+        arrays, meta = snapshot.decode(path.read_bytes())
+        meta.update(slam="paper", fingerprint="0" * 16)
+        path.write_bytes(snapshot.encode(arrays, meta))
+        reason = "slam: 'paper' -> \\(none\\)"
+    store = _store(tmp_path, cfg=cfg)
+    with pytest.raises(SnapshotRefused, match=f"another \\[slam\\] configuration .*{reason}"):
+        store.load()
+    with pytest.raises(snapshot.SnapshotError, match="another filter configuration"):
+        snapshot.restore(path.read_bytes(), cfg)
+    store.close()
+    if case == "a default changed since":  # the operator keeps the map by pinning the old rule
+        store = _store(tmp_path, cfg=dataclasses.replace(cfg, reject_behind_confirmed=False))
+        assert store.load() is not None
+        store.close()
+
+
+def test_every_parameter_default_is_on_record():
+    """A new [slam] parameter or a changed default must be looked at against
+    snapshot.VALUE_BEFORE_PARAMETER: a saved map lacking the parameter ran with the behaviour
+    from before it.  When this fails: if the new parameter's default is not that behaviour
+    (or a default changed), add the older value to VALUE_BEFORE_PARAMETER; then write the
+    defaults anew into tests/data/slam_config_defaults.json."""
+    recorded = json.loads((Path(__file__).parent / "data" / "slam_config_defaults.json")
+                          .read_text())
+    now = snapshot.config_to_plain(SlamConfig())
+    changed = sorted(k for k in set(recorded) | set(now) if recorded.get(k) != now.get(k))
+    assert not changed, f"parameters added or defaults changed: {changed} (see the docstring)"
+    assert set(snapshot.VALUE_BEFORE_PARAMETER) <= set(now)
+    for key, value in snapshot.VALUE_BEFORE_PARAMETER.items():
+        assert value != now[key], key  # an entry equal to the default says nothing
 
 
 def test_interrupted_write_keeps_the_old_snapshot(tmp_path, monkeypatch):

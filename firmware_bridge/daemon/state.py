@@ -13,7 +13,9 @@ or the new snapshot, never a mix; a leftover temp file is removed at the next st
 Reading (:meth:`StateStore.load`) refuses -- with one message naming the file and the
 reason -- a snapshot that is truncated, corrupt (SHA-256), of another format version,
 of another robot, or made under another filter configuration (fingerprint of every
-``[slam]`` parameter), and a state that does not fit the configuration.  Nothing is
+``[slam]`` parameter; a snapshot of an earlier polyslam whose configuration differs only by
+the parameters added since, at the behaviour it had, is not "another": see
+:func:`slam_core.snapshot.config_changes`), and a state that does not fit the configuration.  Nothing is
 restored unless every check passed.  A refused file is never deleted: with
 ``on_bad_snapshot = "refuse"`` (default) the daemon stops with exit status 2 and leaves it
 in place; with ``"move-aside"`` it is renamed ``snapshot.bin.refused-<UTC time>`` and a new
@@ -251,10 +253,14 @@ class StateStore:
             return self._refuse(f"snapshot of robot {meta.get('robot_id')!r}, this is robot "
                                 f"{self.robot_id!r}")
         if meta.get("fingerprint") != self.fingerprint:
-            changed = _config_changes(meta.get("slam"), self.config)
-            return self._refuse(f"made with another [slam] configuration (fingerprint "
-                                f"{meta.get('fingerprint')}, now {self.fingerprint}"
-                                + (f"; {changed}" if changed else "") + ")")
+            changes = snapshot.config_changes(meta.get("slam"), self.config)
+            if changes:
+                return self._refuse(f"made with another [slam] configuration (fingerprint "
+                                    f"{meta.get('fingerprint')}, now {self.fingerprint}; "
+                                    f"{_describe(changes)})")
+            added = sorted(set(snapshot.config_to_plain(self.config)) - set(meta["slam"]))
+            log.info("%s: written by an earlier polyslam; the parameters added since (%s) "
+                     "keep its behaviour, the map continues", path, ", ".join(added))
         if snapshot.state_digest(arrays) != meta.get("digest"):
             return self._refuse("state digest does not match the recorded one")
         try:
@@ -284,14 +290,12 @@ class StateStore:
             f"map, or set [state] on_bad_snapshot = \"move-aside\")")
 
 
-def _config_changes(saved: Any, config: SlamConfig, limit: int = 4) -> str:
-    """``key: old -> new`` for the parameters that differ (a software update may add
-    parameters: they show as ``(none)`` on the old side)."""
-    if not isinstance(saved, dict):
-        return ""
-    now = snapshot.config_to_plain(config)
-    keys = sorted(k for k in set(saved) | set(now) if saved.get(k, ...) != now.get(k, ...))
-    parts = [f"{k}: {saved.get(k, '(none)')!r} -> {now.get(k, '(none)')!r}" for k in keys[:limit]]
-    if len(keys) > limit:
-        parts.append(f"and {len(keys) - limit} more")
+def _describe(changes: list[tuple[str, Any, Any]], limit: int = 4) -> str:
+    """``key: old -> new`` for the first ``limit`` changes (a parameter one side lacks shows
+    as ``(none)``), then how many more."""
+    def shown(value: Any) -> str:
+        return "(none)" if value is None else repr(value)
+    parts = [f"{key}: {shown(old)} -> {shown(new)}" for key, old, new in changes[:limit]]
+    if len(changes) > limit:
+        parts.append(f"and {len(changes) - limit} more")
     return ", ".join(parts)
