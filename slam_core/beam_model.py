@@ -149,14 +149,15 @@ def first_echo(axis: int, xi_ref: float, coeffs: list[float], c0: float, lo: flo
     if samples is None:
         samples = CurveSamples(coeffs, xi_ref, c0, lo, hi)
     us, vs = samples.us, samples.vs
-    if not _reaches_cone(samples, ou, ov, du, dv, cos_half):
+    if not _reaches_cone(samples, ou, ov, du, dv, cos_half, math.sin(half_rad)):
         return None
 
     # --- nearest curve point over the domain: samples, then Newton on the stationarity
     # condition f(u) = (u - ou) + (p(u) - ov) p'(u) = 0 inside the bracketing samples
     j_best, d_best, j = 0, math.inf, 0
     for us_j, vs_j in zip(us, vs, strict=True):
-        d = (us_j - ou) ** 2 + (vs_j - ov) ** 2
+        eu, ev = us_j - ou, vs_j - ov
+        d = eu * eu + ev * ev
         if d < d_best:
             j_best, d_best = j, d
         j += 1
@@ -238,7 +239,7 @@ def first_echo(axis: int, xi_ref: float, coeffs: list[float], c0: float, lo: flo
 
 
 def _reaches_cone(samples: CurveSamples, ou: float, ov: float, du: float, dv: float,
-                  cos_half: float) -> bool:
+                  cos_half: float, sin_half: float | None = None) -> bool:
     """Whether one of the samples' discs meets the closed beam cone (apex ``o``, axis ``d``,
     half-angle with cosine ``cos_half``).  Every point :func:`first_echo` can answer with
     lies on the curve inside the cone (or, a refined cone-edge crossing, on its boundary),
@@ -246,10 +247,26 @@ def _reaches_cone(samples: CurveSamples, ou: float, ov: float, du: float, dv: fl
     seen at distance ``dist`` covers the directions within ``rho = asin(rad / dist)`` of its
     centre's, at ``theta`` from the axis: it meets the cone when the centre is within its
     radius of the apex, ``theta <= rho``, or ``cos(theta - rho) >= cos_half`` (with slack
-    for rounding)."""
+    for rounding).
+
+    With ``sin_half`` (the half-angle's sine, the half-angle under 90 deg) a disc far
+    outside the cone is passed over first without a square root: ``dist sin(theta -
+    alpha)`` (= its across-axis offset times cos(alpha) less its along-axis one times
+    sin(alpha)) bounds its centre's distance to the cone from below, so a disc with that
+    above its radius does not meet it.  The margin (1e-8 rad / sin(alpha) of the distance)
+    is far wider than the slack of the exact test, which then refuses that disc too: the
+    answer is the same, for less work."""
     cos_lim = cos_half - 1e-9
+    quick = sin_half is not None and cos_half > 0.0
+    if quick:
+        margin = 1e-8 / sin_half
     for cu, cv, rad in zip(samples.cu, samples.cv, samples.rad, strict=True):
         eu, ev = cu - ou, cv - ov
+        if quick:
+            along, across = eu * du + ev * dv, abs(eu * dv - ev * du)
+            if across * cos_half - along * sin_half > rad + margin * (across + abs(along)) \
+                    + 1e-11:
+                continue
         dist = math.hypot(eu, ev)
         if dist <= rad * (1.0 + 1e-9) + 1e-12:
             return True

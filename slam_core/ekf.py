@@ -261,7 +261,7 @@ class PolyEKF:
         HP += H_c0[:, None] * P[cols]
         S = HP[:, :3] @ H_pose.T
         S += HP[:, cols] * H_c0
-        if np.ndim(R) == 2:  # correlated rows (shape errors shared along a landmark)
+        if isinstance(R, np.ndarray) and R.ndim == 2:  # correlated rows (shared shape errors)
             S += R
         else:
             S.ravel()[:: k + 1] += R

@@ -135,8 +135,11 @@ class LandmarkStore:
         """Approximate (n, 4) boxes [x1_min, x2_min, x1_max, x2_max] from a few samples."""
         n = self.count
         frac = self._box_fractions if samples == 5 else np.linspace(0.0, 1.0, samples)[:, None]
-        U = self.domain[:n, 0] + frac * (self.domain[:n, 1] - self.domain[:n, 0])  # (s, n)
-        V = polyval(self.shape[:n].T, c0[:n], U - self.xi_ref[:n])
+        lo, hi = self.domain[:n].T
+        U = frac * (hi - lo)
+        U += lo                                                          # (s, n)
+        V = horner(self.shape[:n].T, U - self.xi_ref[:n])  # polyval's values, in place
+        V += c0[:n]
         axis = self.axis[:n].astype(bool)
         X1, X2 = np.where(axis, V, U), np.where(axis, U, V)
         box = np.empty((n, 4))

@@ -390,31 +390,34 @@ class PolySlam:
         radius = 0.5 * np.hypot(box[:, 2] - box[:, 0], box[:, 3] - box[:, 1]) + 0.01
         d = centre[None, :, :] - origins[:, None, :]
         dist = np.hypot(d[..., 0], d[..., 1])
-        off = np.abs((np.arctan2(d[..., 1], d[..., 0]) - phis[:, None] + math.pi)
+        # within range first: the angles only of those (a few of the map's landmarks)
+        beam, slot = (dist - radius <= cfg.max_range_m).nonzero()
+        d, dist, radius = d[beam, slot], dist[beam, slot], radius[slot]
+        off = np.abs((np.arctan2(d[:, 1], d[:, 0]) - phis[beam] + math.pi)
                      % (2.0 * math.pi) - math.pi)
-        width = np.arcsin(np.minimum(radius[None, :] / np.maximum(dist, 1e-9), 1.0))
-        half = self._half_rad[sensors]
-        beam, slot = (((off <= half[:, None] + width) | (dist <= radius[None, :]))
-                      & (dist - radius[None, :] <= cfg.max_range_m)).nonzero()
-        consumed = np.zeros(k, bool)
+        width = np.arcsin(np.minimum(radius / np.maximum(dist, 1e-9), 1.0))
+        inside = (off <= self._half_rad[sensors[beam]] + width) | (dist <= radius)
+        beam, slot = beam[inside], slot[inside]
+        consumed = [False] * k
         if len(beam):
             y, H_pose, H_c0, ok = self._range_rows(slot, sensors[beam], origins[beam],
                                                    phis[beam], z[beam])
             # per reading, the landmark of the nearest predicted echo (largest y = z - h)
-            pick = np.full(k, -1)
-            for i in ok.nonzero()[0]:
-                b = beam[i]
-                if pick[b] < 0 or y[i] > y[pick[b]]:
+            # (in plain Python: a handful of rows, where numpy scalars cost more than this)
+            y_l, beam_l = y.tolist(), beam.tolist()
+            pick = [-1] * k
+            for i in ok.nonzero()[0].tolist():
+                b = beam_l[i]
+                if pick[b] < 0 or y_l[i] > y_l[pick[b]]:
                     pick[b] = i
             rows = []
-            for b in range(k):
-                i = pick[b]
+            for b, i in enumerate(pick):
                 if i < 0:
                     continue
-                if y[i] > window_m:  # longer than predicted: the surface stayed silent
+                if y_l[i] > window_m:  # longer than predicted: the surface stayed silent
                     consumed[b] = True
                     rep.longer += 1
-                elif y[i] < -window_m:  # shorter: something in between
+                elif y_l[i] < -window_m:  # shorter: something in between
                     rep.shorter += 1
                     consumed[b] = cfg.shorter_readings == "drop"
                 else:
@@ -433,11 +436,11 @@ class PolySlam:
                 rep.nis, rep.nis_dof = ekf.last_nis, ekf.last_dof
                 lifecycle.record_support(lm, slot[r][accepted], self.step_count,
                                          cfg.confirm_min_support)
-        if consumed.all():  # nothing for extraction: best and eps are not looked at
-            return consumed, np.zeros(k, np.int64), np.full(k, np.inf)
+        if all(consumed):  # nothing for extraction: best and eps are not looked at
+            return np.array(consumed), np.zeros(k, np.int64), np.full(k, np.inf)
         origins, phis = self._rays(sensors)
         best, eps = self._nearest_landmarks(origins, phis, z)
-        return consumed, best, eps
+        return np.array(consumed), best, eps
 
     def _drop_occluded(self, rows: list[int], beam: np.ndarray, slot: np.ndarray,
                        origins: np.ndarray, phis: np.ndarray, z: np.ndarray,
@@ -656,12 +659,11 @@ class PolySlam:
                    lm.domain[slots].tolist(), origins.tolist(), phis.tolist(), z.tolist(),
                    self._sensor_xy[sensors].tolist(), sensors.tolist(), strict=True)
         half, cos_half, cos_spec = self._half, self._cos_half, self._cos_spec
+        corner_ends = self.config.corner_ends
         curves: dict[int, CurveSamples] = {}  # a landmark's samples, shared by the beams
         slot_list = slots.tolist()
         for i, (axis, xi_ref, coeffs, c0, (lo, hi), (o1, o2), phi, zi, (sx, sy), sensor) in \
                 enumerate(rows):
-            do1_dth = -sx * sin_th - sy * cos_th
-            do2_dth = sx * cos_th - sy * sin_th
             if half[sensor] > 0.0:
                 slot = slot_list[i]
                 samples = curves.get(slot)
@@ -672,10 +674,12 @@ class PolySlam:
                     samples = curves[slot] = shape.at(c0)
                 echo = first_echo(axis, xi_ref, coeffs, c0, lo, hi, o1, o2, phi,
                                   cos_half[sensor], half[sensor], cos_spec[sensor],
-                                  self.config.corner_ends, samples)
+                                  corner_ends, samples)
                 if echo is None:
                     continue
                 t, dt_d1, dt_d2, dt_dphi, H_c0[i], _ = echo
+                do1_dth = -sx * sin_th - sy * cos_th
+                do2_dth = sx * cos_th - sy * sin_th
                 H_pose[i] = (dt_d1, dt_d2, dt_d1 * do1_dth + dt_d2 * do2_dth + dt_dphi)
                 y[i] = zi - t if innovation else t
                 ok[i] = True
@@ -693,6 +697,8 @@ class PolySlam:
             g = slope * du - dv
             if abs(g) < min_sin * math.sqrt(1.0 + slope * slope):
                 continue
+            do1_dth = -sx * sin_th - sy * cos_th
+            do2_dth = sx * cos_th - sy * sin_th
             dt_dou, dt_dov = -slope / g, 1.0 / g
             dt_d1, dt_d2 = (dt_dou, dt_dov) if axis == 0 else (dt_dov, dt_dou)
             dt_dphi = -t * (slope * du_dphi - dv_dphi) / g

@@ -104,3 +104,36 @@ def test_a_disc_wider_than_its_angle_off_the_axis_meets_the_cone():
     cos_half = math.cos(math.radians(5.0))
     assert _reaches_cone(disc_at(40.0), 0.0, 0.0, 1.0, 0.0, cos_half)
     assert not _reaches_cone(disc_at(70.0), 0.0, 0.0, 1.0, 0.0, cos_half)
+
+
+def test_the_quick_disc_rejection_refuses_only_discs_the_exact_test_refuses():
+    """_reaches_cone's first test (no square root: the disc's offset across the cone's edge)
+    passes over a disc only when the exact test would refuse it too: the same answer with
+    and without it, over discs drawn just inside and just outside the cone's edge (where
+    a wrong margin or sign would show), far outside it, behind the apex and around it."""
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    rng = np.random.default_rng(16)
+    disagree = rejected = 0
+    for _ in range(20000):
+        half = rng.uniform(math.radians(1.0), math.radians(80.0))
+        phi = rng.uniform(-math.pi, math.pi)
+        dist = 10.0 ** rng.uniform(-3.0, 1.0)
+        rad = dist * rng.uniform(0.0, 1.2)
+        rho = math.asin(min(rad / dist, 1.0))
+        # the disc's angle off the axis: at the edge (alpha + rho) give or take a little,
+        # or anywhere
+        edge = half + rho + rng.choice([-1.0, 1.0]) * 10.0 ** rng.uniform(-12.0, -1.0)
+        theta = edge if rng.random() < 0.7 else rng.uniform(0.0, math.pi)
+        a = phi + rng.choice([-1.0, 1.0]) * theta
+        o = rng.uniform(-3.0, 3.0, 2)
+        disc = SimpleNamespace(cu=[o[0] + dist * math.cos(a)], cv=[o[1] + dist * math.sin(a)],
+                               rad=[rad])
+        args = (disc, o[0], o[1], math.cos(phi), math.sin(phi), math.cos(half))
+        exact = _reaches_cone(*args)
+        disagree += exact != _reaches_cone(*args, math.sin(half))
+        rejected += not exact
+    assert disagree == 0
+    assert rejected > 5000  # both answers were drawn often
