@@ -54,7 +54,10 @@ class _VersionAction(argparse.Action):
         parser.exit(0)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The command line of every command, or with ``only`` (one of COMMAND_MODULES) of
+    that command alone: each command's module is imported to register its options, which
+    a robot's ``polyslam run`` does not need before its first step (~15 ms CPU for all)."""
     common = verbosity_options()
     parser = OneLineParser(
         prog="polyslam", parents=[common],
@@ -64,7 +67,7 @@ def build_parser() -> argparse.ArgumentParser:
                "input (one line on standard error).  Details: polyslam COMMAND --help.")
     parser.add_argument("--version", action=_VersionAction)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for name in COMMAND_MODULES:
+    for name in COMMAND_MODULES if only is None else (only,):
         try:
             module = importlib.import_module(f"firmware_bridge.commands.{name}")
         except ModuleNotFoundError as err:
@@ -102,8 +105,21 @@ def _quiet_broken_pipe() -> int:
     return 141  # as if killed by SIGPIPE, the shell's convention (128 + 13)
 
 
+def named_command(argv: list[str]) -> str | None:
+    """The module of the command the line names (its first word that is not an option),
+    or None: no command, help asked before it, or a word that is not a command (the whole
+    command line then answers, listing them)."""
+    for word in argv:
+        if word in ("-h", "--help"):
+            return None
+        if not word.startswith("-"):
+            module = word.replace("-", "_")
+            return module if module in COMMAND_MODULES else None
+    return None
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+    parser = build_parser(named_command(sys.argv[1:] if argv is None else argv))
     try:
         args = parser.parse_args(argv)
     except BrokenPipeError:  # polyslam --help | head -1

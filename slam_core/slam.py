@@ -29,7 +29,6 @@ from slam_core.consistency import NisMonitor
 from slam_core.echo_placement import BeamSensor, place_at_echo
 from slam_core.ekf import PolyEKF
 from slam_core.errors import MapFullError
-from slam_core.iterated import iterate_association
 from slam_core.landmarks import LandmarkStore
 from slam_core.polynomial import (
     PolyFit,
@@ -39,7 +38,6 @@ from slam_core.polynomial import (
     ray_hit,
     sample_curve,
 )
-from slam_core.scan_align import AlignSettings, CurveTarget, align, body_points, check_prior
 
 SYMMETRIZE_EVERY = 10
 #: steps between the checks for landmarks extracted through a wall (reject_behind_confirmed)
@@ -305,6 +303,8 @@ class PolySlam:
         Returns ``(associated (k,) bool, best (k,), eps (k,))``: the beams that went into the
         update, and for the others their nearest landmark and approximation error at the
         posterior pose (for Q_bad or the clusters)."""
+        from slam_core.iterated import iterate_association  # imported for this association only
+
         cfg, ekf, lm = self.config, self.ekf, self.landmarks
         prior = ekf.pose.copy()
 
@@ -338,6 +338,9 @@ class PolySlam:
         """Scan-to-map alignment (slam_core.scan_align) of the beams against the landmarks
         near the robot; returns the update's first linearisation point, or None when the
         alignment is refused.  May inflate the pose covariance (see check_prior)."""
+        # imported here: only with scan_alignment = "map" (not before a robot's first step)
+        from slam_core.scan_align import AlignSettings, CurveTarget, align, body_points, check_prior
+
         cfg, ekf, lm = self.config, self.ekf, self.landmarks
         pose = ekf.pose
         reach = cfg.max_range_m + cfg.align_window_m

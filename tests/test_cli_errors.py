@@ -4,6 +4,7 @@ behind.  Broken pipes end quietly.  (Issue 17; each row is a case a user ran int
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import subprocess
@@ -237,3 +238,20 @@ def test_version_and_verbosity_after_the_command(tmp_path):
     for flags in (["-v"], ["-q"], ["-vv"]):
         proc = _polyslam(["status", "--file", "nowhere.json", *flags], tmp_path)
         assert proc.returncode == 2 and "no status file" in proc.stderr, (flags, proc.stderr)
+
+
+def test_a_named_command_gets_its_own_parser_and_the_rest_the_whole_line():
+    """`polyslam run ...` registers only `run` (a robot's start-up does not import the
+    other commands); no command, help before it, or an unknown word: every command."""
+    from firmware_bridge import cli
+
+    assert cli.named_command(["-v", "run", "--config", "x.toml"]) == "run"
+    assert cli.named_command(["mock-serial", "--robot", "r1"]) == "mock_serial"
+    for argv in ([], ["-h", "run"], ["--version"], ["frobnicate"], ["-q", "--help"]):
+        assert cli.named_command(argv) is None
+    sub = next(a for a in cli.build_parser("run")._actions
+               if isinstance(a, argparse._SubParsersAction))
+    assert list(sub.choices) == ["run"]
+    every = next(a for a in cli.build_parser()._actions
+                 if isinstance(a, argparse._SubParsersAction))
+    assert {"run", "simulate", "mock-serial", "status"} <= set(every.choices)

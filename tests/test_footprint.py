@@ -38,6 +38,11 @@ FORBIDDEN_PREFIXES = ("mock_hw", "firmware_bridge.simulation", "firmware_bridge.
                       "firmware_bridge.core_bench", "firmware_bridge.serial_bench",
                       "firmware_bridge.stack_bench", "firmware_bridge.teamlink.bench")
 TEAM_PREFIXES = ("firmware_bridge.teamlink", "slam_core.team")
+#: not before the first step of the default configuration: the other commands (the command
+#: line registers only the one it runs), the statistical association, scan alignment
+NOT_BY_DEFAULT = ("slam_core.iterated", "slam_core.scan_align", *(
+    f"firmware_bridge.commands.{name}" for name in
+    ("simulate", "replay", "bench", "mock_serial", "mock_world", "status", "stop")))
 
 
 def imported_by(tmp_path: Path, *args: str) -> list[str]:
@@ -61,6 +66,7 @@ def assert_lean(modules: list[str], team: bool) -> None:
     assert third_party(modules) == expected
     ours = [m for m in modules if m.partition(".")[0] in OURS | {"mock_hw"}]
     assert not [m for m in ours if m.startswith(FORBIDDEN_PREFIXES)]
+    assert not [m for m in ours if m.startswith(NOT_BY_DEFAULT)]
     if not team:
         assert not [m for m in ours if m.startswith(TEAM_PREFIXES)]
 
