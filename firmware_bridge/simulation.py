@@ -192,9 +192,16 @@ class SimAgent:
         new_counts = robot.encoder_counts()
         delta = (new_counts - self._counts) * slam.config.metres_per_count
         self._counts = new_counts
-        ranges = robot.ranges() if self.sense else np.full(slam.config.n_sensors, np.nan)
+        later = None
+        if not self.sense:
+            ranges = np.full(slam.config.n_sensors, np.nan)
+        elif slam.config.later_echoes:  # the first three echoes, as the filter takes them
+            echoes = robot.echo_ranges(3)
+            ranges, later = echoes[:, 0].copy(), echoes[:, 1:]
+        else:
+            ranges = robot.ranges()
         t0 = time.perf_counter()
-        rep = slam.step(float(delta[0]), float(delta[1]), ranges)
+        rep = slam.step(float(delta[0]), float(delta[1]), ranges, later)
         self.step_s[self.k] = time.perf_counter() - t0
         self.diverged += rep.diverged
         self.updates += rep.updates

@@ -145,6 +145,22 @@ class SimulatedRobot:
         return [SonarEcho(float(d), 0.27 / max(float(d), 0.01) * 0.6 ** k)
                 for k, d in enumerate(noisy[:max_echoes])]
 
+    def echo_ranges(self, max_echoes: int = 3) -> np.ndarray:
+        """One ping of every range sensor: up to ``max_echoes`` echo ranges each, nearest
+        first, ``nan`` padded; shape (n_s, max_echoes).  Its first column is what
+        :meth:`ranges` reads, from other noise draws (the sonar draws one per echo)."""
+        out = np.full((len(self.sensor_poses), max_echoes), np.nan)
+        if self.range_sensor.model == "sonar":
+            mounts = [self.sensor_origin(i) for i in range(len(self.sensor_poses))]
+            pings = self._sonar().ping_all(np.array([o for o, _ in mounts]),
+                                           np.array([h for _, h in mounts]), self.sensor_rng,
+                                           max_echoes)
+        else:
+            pings = [self.echoes(i, max_echoes) for i in range(len(self.sensor_poses))]
+        for i, echoes in enumerate(pings):
+            out[i, :len(echoes)] = [e.range_m for e in echoes[:max_echoes]]
+        return out
+
     def ranges(self) -> np.ndarray:
         """One reading per range sensor (first echo), ``nan`` for no return; shape (n_s,)."""
         out = np.full(len(self.sensor_poses), np.nan)

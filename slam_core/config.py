@@ -225,6 +225,12 @@ class SlamConfig:
     the window: something in between) goes to landmark extraction (``extract``: how the map
     grows) or is dropped (``drop``).  A longer one (the predicted surface did not answer:
     specular loss, multipath) is always rejected."""
+    later_echoes: bool = False
+    """beam model: a reading shorter than the predicted first echo whose sensor also heard a
+    later echo (the 2nd or 3rd, ``PolySlam.step``'s ``later_echoes_m``) within the window of
+    that prediction gives the landmark's update row from that echo: the nearer surface in
+    the beam answered first, the mapped one after it.  The first echo still goes to
+    extraction (``shorter_readings``)."""
 
     # --- motion model
     wheelbase_m: float = khepera3.WHEELBASE_M

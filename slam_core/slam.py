@@ -70,6 +70,9 @@ class StepReport:
     """beam model: readings rejected as longer than the first echo predicted from the map."""
     shorter: int = 0
     """beam model: readings shorter than the first echo predicted (something in between)."""
+    later_echo_rows: int = 0
+    """beam model, ``later_echoes``: of those, the ones whose sensor's 2nd or 3rd echo gave
+    the landmark's row."""
     behind_wall: int = 0
     """readings not mapped: their ray crosses a confirmed landmark (reject_behind_confirmed)."""
     point_reflectors: int = 0
@@ -135,9 +138,13 @@ class PolySlam:
         self._joint_gates = chi2_gates(cfg.n_sensors)
 
     # ------------------------------------------------------------------ step
-    def step(self, delta_left_m: float, delta_right_m: float,
-             ranges_m: np.ndarray) -> StepReport:
-        """Predict with the wheel increments, then update and map with the ranges."""
+    def step(self, delta_left_m: float, delta_right_m: float, ranges_m: np.ndarray,
+             later_echoes_m: np.ndarray | None = None) -> StepReport:
+        """Predict with the wheel increments, then update and map with the ranges.
+
+        ``ranges_m`` (n_sensors,): each sensor's first echo, ``nan`` for none.
+        ``later_echoes_m`` (n_sensors, m), optional: the echoes each sensor heard after the
+        first, nearest first, ``nan`` padded; used only with ``config.later_echoes``."""
         cfg, ekf, lm = self.config, self.ekf, self.landmarks
         self.step_count += 1
         rep = StepReport(step=self.step_count)
@@ -176,7 +183,9 @@ class PolySlam:
             good = extend = near.nonzero()[0][:0]
         elif self._beam_on and n:
             window = sigma if cfg.beam_window == "sigma" else rho
-            near, best, eps = self._update_beam(sensors, z, origins, phis, window, rep)
+            later = (np.asarray(later_echoes_m, float)[sensors]
+                     if cfg.later_echoes and later_echoes_m is not None else None)
+            near, best, eps = self._update_beam(sensors, z, origins, phis, window, rep, later)
             good = extend = near.nonzero()[0][:0]
         else:
             # the paper's association: each axis point's nearest landmark (the two branches
@@ -371,7 +380,8 @@ class PolySlam:
         return start
 
     def _update_beam(self, sensors: np.ndarray, z: np.ndarray, origins: np.ndarray,
-                     phis: np.ndarray, window_m: float, rep: StepReport
+                     phis: np.ndarray, window_m: float, rep: StepReport,
+                     later: np.ndarray | None = None
                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Association and update with the beam-aware model (slam_core/beam_model.py).
 
@@ -380,7 +390,9 @@ class PolySlam:
         update row on that landmark (then gated by ``beam_gate_chi2``); longer by more:
         the predicted surface did not answer (specular loss, multipath), rejected;
         shorter by more, or no landmark answering: something not in the map, for
-        extraction (or dropped, ``shorter_readings``).  Returns ``(consumed (k,) bool,
+        extraction (or dropped, ``shorter_readings``), and with ``later`` ((k, m) echoes
+        after each reading's first, ``later_echoes``) the first of them within the window
+        of the prediction gives the row instead.  Returns ``(consumed (k,) bool,
         best (k,), eps (k,))`` like :meth:`_update_statistical`: the readings that are
         not for extraction, and for the others the nearest landmark and approximation
         error of their axis point at the posterior pose."""
@@ -414,6 +426,7 @@ class PolySlam:
                 if pick[b] < 0 or y_l[i] > y_l[pick[b]]:
                     pick[b] = i
             rows = []
+            z_row = z  # the echo each reading's row is made of (a later one: a copy)
             for b, i in enumerate(pick):
                 if i < 0:
                     continue
@@ -423,15 +436,26 @@ class PolySlam:
                 elif y_l[i] < -window_m:  # shorter: something in between
                     rep.shorter += 1
                     consumed[b] = cfg.shorter_readings == "drop"
+                    if later is not None:
+                        # h = z - y is the predicted echo; a later echo e near it: y = e - h
+                        fits = np.abs(later[b] - (z[b] - y_l[i])) <= window_m  # nan: False
+                        if fits.any():
+                            e = float(later[b][fits.argmax()])
+                            if z_row is z:
+                                z_row, y = z.copy(), y.copy()
+                            y[i] += e - z[b]
+                            z_row[b] = e
+                            rows.append(i)
+                            rep.later_echo_rows += 1
                 else:
                     consumed[b] = True
                     rows.append(i)
             if rows and cfg.reject_behind_confirmed:
-                rows = self._drop_occluded(rows, beam, slot, origins, phis, z, box, rep)
+                rows = self._drop_occluded(rows, beam, slot, origins, phis, z_row, box, rep)
             if rows:
                 r = np.array(rows)
                 b = beam[r]
-                R = self._row_noise(slot[r], origins[b], phis[b], z[b] - y[r], H_c0[r])
+                R = self._row_noise(slot[r], origins[b], phis[b], z_row[b] - y[r], H_c0[r])
                 accepted = ekf.update(y[r], H_pose[r], H_c0[r], slot[r], R,
                                       gate_chi2=cfg.beam_gate_chi2)
                 rep.updates = int(np.count_nonzero(accepted))

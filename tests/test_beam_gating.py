@@ -62,6 +62,42 @@ def test_a_shorter_reading_is_not_an_update_of_the_wall(policy, extracted):
     assert cluster_points(slam) == extracted
 
 
+def later_reading(slam: PolySlam, first_m: float, later_m: list[float]):
+    z = np.full(slam.config.n_sensors, np.nan)
+    z[FRONT] = first_m
+    later = np.full((slam.config.n_sensors, 2), np.nan)
+    later[FRONT, :len(later_m)] = later_m
+    return slam.step(0.0, 0.0, z, later)
+
+
+@pytest.mark.parametrize("on", [False, True])
+def test_the_wall_heard_after_something_nearer_updates_it(on):
+    """First echo 0.5 m (something in between), second 0.95 m: the wall's predicted echo
+    (0.944 m).  With ``later_echoes`` the second echo is the wall's row; the first still
+    goes to extraction either way."""
+    slam = slam_facing_a_wall(later_echoes=on)
+    c0_var = slam.ekf.P[3, 3]
+    rep = later_reading(slam, 0.5, [0.95, 1.7])
+    assert rep.shorter == 1 and cluster_points(slam) == 1
+    assert (rep.updates, rep.later_echo_rows) == ((1, 1) if on else (0, 0))
+    assert (slam.ekf.P[3, 3] < c0_var) == on
+
+
+def test_a_later_echo_far_from_the_wall_is_no_row():
+    slam = slam_facing_a_wall(later_echoes=True)
+    rep = later_reading(slam, 0.5, [0.7, 1.6])  # neither is within the window of 0.944 m
+    assert rep.updates == rep.later_echo_rows == 0 and rep.shorter == 1
+
+
+def test_later_echoes_leave_a_reading_at_the_wall_alone():
+    """A first echo at the wall is its row as always: the later echoes are not looked at."""
+    a, b = slam_facing_a_wall(later_echoes=True), slam_facing_a_wall()
+    rep_a = later_reading(a, 0.954, [1.6])
+    rep_b = one_reading(b, FRONT, 0.954)
+    assert rep_a.updates == rep_b.updates == 1 and rep_a.later_echo_rows == 0
+    assert np.array_equal(a.ekf.x, b.ekf.x) and np.array_equal(a.ekf.P, b.ekf.P)
+
+
 def test_the_simulated_robot_is_configured_with_its_worlds_sensor():
     ray = sensor_config(load_world("paper-ideal"), None)
     assert ray.beam_half_angle_rad == (0.0,)

@@ -20,7 +20,13 @@ from drivers.khepera3 import FirmwareVersion
 from drivers.units import units_for_firmware
 from firmware_bridge.daemon.config import DaemonConfig, config_from_document
 from firmware_bridge.daemon.loop import Daemon
-from firmware_bridge.daemon.steplog import read_log, replay_log
+from firmware_bridge.daemon.steplog import (
+    StepLogError,
+    decode_line,
+    encode_record,
+    read_log,
+    replay_log,
+)
 from mock_hw.urlhandler import register_url_handler
 from mock_hw.world import load_world
 from slam_core import metrics, snapshot
@@ -81,6 +87,35 @@ def test_maps_the_arena_and_the_log_replays_bit_identically(tmp_path):
     last = [r for _, r in read_log(cfg.state.dir / "steps.log").records if r.get("t") == "step"][-1]
     # what an observer (run --rerun) is shown: the ranges of the last step, as logged
     assert [None if not np.isfinite(v) else v for v in daemon.last_ranges_m] == last["us"]
+    assert "us2" not in last  # only with [slam] later_echoes
+
+
+def test_later_echoes_reach_the_filter_and_the_log_replays_them(tmp_path):
+    """With ``[slam] later_echoes`` the 2nd and 3rd echo of every G reply go to the filter
+    and into the step log (``us2``), and the replay uses them: bit-identical."""
+    cfg = make_config(tmp_path, loop={"max_steps": 40}, slam={"later_echoes": True})
+    register_url_handler()
+    port = serial.serial_for_url("k3emu://paper?robot=r3&clock=virtual&pace=0&seed=1",
+                                 baudrate=115200, timeout=0.2)  # the sonar: several echoes
+    daemon = make_daemon(cfg, port)
+    daemon.run()
+    steps = [r for _, r in read_log(cfg.state.dir / "steps.log").records if r.get("t") == "step"]
+    assert all(len(r["us2"]) == 5 and all(len(e) == 2 for e in r["us2"]) for r in steps)
+    later = [v for r in steps for row in r["us2"] for v in row if v is not None]
+    firsts = [v for r in steps for v in r["us"] if v is not None]
+    assert later and min(later) > min(firsts)  # a later echo is farther than some first one
+    result = replay_log(cfg.state.dir / "steps.log")
+    assert result.mismatches == [] and result.digest == snapshot_digest(cfg)
+    # a step record whose us2 is not 5 x 2 echoes: one clear error naming the line
+    path = cfg.state.dir / "steps.log"
+    lines = path.read_bytes().splitlines(keepends=True)
+    n = next(i for i, line in enumerate(lines) if b'"us2"' in line)
+    rec = decode_line(lines[n].rstrip(b"\n"))
+    rec["us2"] = rec["us2"][:4]
+    lines[n] = encode_record(rec)
+    path.write_bytes(b"".join(lines))
+    with pytest.raises(StepLogError, match=f"line {n + 1}: us2 holds \\(4, 2\\) echoes"):
+        replay_log(path)
 
 
 def test_resume_continues_the_map_and_the_schedule(tmp_path):

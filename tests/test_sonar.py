@@ -157,6 +157,25 @@ def test_robot_ranges_are_the_first_echo_of_each_sensor():
     assert robot.echoes(front, 3)[0].range_m == ranges[front]
 
 
+@pytest.mark.parametrize("model", ["sonar", "ray"])
+def test_robot_echo_ranges_are_every_sensors_echoes_nearest_first(model):
+    # three walls ahead of US3 (a short one at 0.5 m, one at 1 m, a long one at 2 m)
+    text = (world_of((0.5, 0.05, 0.5, 0.3), (1.0, -0.05, 1.0, -0.3), (2.0, -3.0, 2.0, 3.0))
+            + f'[range_sensor]\nmodel = "{model}"\nnoise_std_m = 0.0\n'
+            + ("dropout_prob = 0.0\noutlier_prob = 0.0\n" if model == "sonar" else ""))
+    robot = SimulatedRobot(parse_world(text), np.zeros(3), np.random.default_rng(0))
+    echoes = robot.echo_ranges(3)
+    assert echoes.shape == (5, 3)
+    front = 2
+    sx = robot.sensor_origin(front)[0][0]
+    expected = [0.5 - sx, 1.0 - sx, 2.0 - sx] if model == "sonar" else [2.0 - sx]  # the ray:
+    row = echoes[front][np.isfinite(echoes[front])]  # only what crosses the axis (x2 = 0)
+    assert row == pytest.approx(expected, abs=0.011)
+    for r in echoes:  # nearest first, nan after the last echo
+        finite = np.isfinite(r)
+        assert not (~finite[:-1] & finite[1:]).any() and np.all(np.diff(r[finite]) > 0)
+
+
 def test_emulator_g_reply_carries_several_echoes_to_the_driver():
     text = (world_of((0.5, 0.05, 0.5, 0.3), (1.0, -0.05, 1.0, -0.3), (2.0, -3.0, 2.0, 3.0))
             + "[range_sensor]\nnoise_std_m = 0.0\ndropout_prob = 0.0\noutlier_prob = 0.0\n"

@@ -58,6 +58,9 @@ class Observation:
     """Duration of the ``R`` exchange: the counts were read at some instant inside it."""
     ranges_at_s: np.ndarray = field(default_factory=lambda: np.full(5, np.nan))
     """(5,) middle of each ``G,n`` exchange (s, loop clock); ``nan`` where not read."""
+    later_echoes_m: np.ndarray = field(default_factory=lambda: np.full((5, 2), np.nan))
+    """(5, 2) the 2nd and 3rd echo of US1..US5 (m, the same reply as the first); ``nan``
+    = none."""
 
 
 @dataclass(frozen=True)
@@ -269,6 +272,7 @@ class RobotLink:
         failed = 0
         ranges = np.full(5, np.nan)
         ranges_at = np.full(5, np.nan)
+        later = np.full((5, 2), np.nan)
         for sensor in self.sensors.ultrasound:
             t_asked = self._clock()
             try:
@@ -280,6 +284,8 @@ class RobotLink:
             if echoes:
                 ranges[sensor - 1] = echoes[0].distance_m
                 ranges_at[sensor - 1] = 0.5 * (t_asked + self._clock())
+                for j, echo in enumerate(echoes[1:3]):
+                    later[sensor - 1, j] = echo.distance_m
         ir: tuple[float, ...] | None = None
         try:
             ir = driver.read_proximity().distances_m
@@ -288,7 +294,8 @@ class RobotLink:
             failed += 1
         return Observation((enc.left_counts, enc.right_counts), ranges, ir, failed,
                            self._clock() - t0, counts_at_s=0.5 * (t0 + t_counts),
-                           counts_window_s=t_counts - t0, ranges_at_s=ranges_at)
+                           counts_window_s=t_counts - t0, ranges_at_s=ranges_at,
+                           later_echoes_m=later)
 
     def command(self, left_mps: float, right_mps: float) -> bool:
         """Set the wheel speeds (clipped to the device maximum); False when it failed."""

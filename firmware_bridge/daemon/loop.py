@@ -445,7 +445,8 @@ class Daemon:
         dl, dr = odo.advance(obs.counts)
         fix = self._to_range_time(obs, dl, dr)
         self._consistent = False
-        rep: StepReport = slam.step(dl + fix[0], dr + fix[1], obs.ranges_m)
+        later = obs.later_echoes_m if slam.config.later_echoes else None
+        rep: StepReport = slam.step(dl + fix[0], dr + fix[1], obs.ranges_m, later)
         self.last_ranges_m = obs.ranges_m
         self._consistent = True
         cmd = self.plan.command(self._plan_row(), obs.ranges_m)
@@ -461,7 +462,7 @@ class Daemon:
         if not sent:
             self.counters.command_failures += 1
         self.last_command = cmd
-        # "enc" and "us" are what the replay uses (exact); the rest is for people
+        # "enc", "us" (and "us2") are what the replay uses (exact); the rest is for people
         ir = None if obs.ir_m is None else [
             None if v is None else round(v, 4) for v in finite_or_none(obs.ir_m)]
         record = {"t": "step", "k": slam.step_count, "ts": round(time.time(), 3),
@@ -470,6 +471,8 @@ class Daemon:
                   "io_ms": round(1e3 * io_s, 3), "late_ms": round(1e3 * late_s, 3)}
         if fix != (0.0, 0.0):
             record["fix"] = list(fix)  # added to the encoder increments (m); the replay does too
+        if later is not None:
+            record["us2"] = [finite_or_none(row) for row in later]
         self._record(record)
         for key, value in (("io", io_s), ("predict", rep.predict_s), ("update", rep.update_s),
                            ("extraction", rep.extraction_s)):

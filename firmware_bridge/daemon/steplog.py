@@ -13,7 +13,9 @@ and the snapshot step it resumed from, if any), followed by:
 ``step``      ``k`` (map step), ``enc`` (encoder counts), ``us`` (US1..US5 first echo in m,
               ``null`` = none), ``ir`` (IR0..IR8 in m, ``null`` = nothing in range; or
               ``null`` when the read failed), ``cmd`` (wheel speeds sent, m/s), ``src``
-              (who chose them), ``ts`` (Unix time), ``io_ms``, ``late_ms``;
+              (who chose them), ``ts`` (Unix time), ``io_ms``, ``late_ms``; with ``[slam]
+              later_echoes`` also ``us2`` (per sensor its 2nd and 3rd echo in m, ``null`` =
+              none);
 ``snapshot``  ``k``, ``digest``: a snapshot of the state after step ``k`` is being written
               (logged and synced *before* the file is renamed into place);
 ``event``     link lost / reconnected, IR override ... (informational);
@@ -310,7 +312,14 @@ def replay_log(path: str | Path,
                 dl, dr = dl + float(fix[0]), dr + float(fix[1])
                 counts = new
                 ranges = np.array([np.nan if v is None else float(v) for v in rec["us"]])
-                slam.step(dl, dr, ranges)
+                later = None
+                if "us2" in rec:
+                    later = np.array([[np.nan if v is None else float(v) for v in row]
+                                      for row in rec["us2"]])
+                    if later.shape != (len(ranges), 2):
+                        raise fail(lineno, f"us2 holds {later.shape} echoes, expected "
+                                           f"({len(ranges)}, 2)")
+                slam.step(dl, dr, ranges, later)
                 if on_step is not None:  # an observer (replay log --rerun): filter, ranges, record
                     on_step(slam, ranges, rec)
                 replayed += 1
