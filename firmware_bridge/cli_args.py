@@ -79,6 +79,24 @@ def probability(text: str) -> float:
     return value
 
 
+def clock_file(text: str) -> Path:
+    """argparse type of ``--sim-clock FILE`` (made by the emulator): a new file, or an old
+    clock file, in an existing directory."""
+    from mock_hw.clock import ClockFileError, SharedClock
+
+    path = Path(text)
+    if path.exists() or path.is_symlink():
+        try:
+            SharedClock.open(path).close()
+        except ClockFileError:
+            raise argparse.ArgumentTypeError(f"{text!r} exists and is not a clock file "
+                                             "(refusing to replace it)") from None
+    if not path.absolute().parent.is_dir():
+        raise argparse.ArgumentTypeError(f"directory {str(path.absolute().parent)!r} "
+                                         "does not exist")
+    return path
+
+
 # ------------------------------------------------------------------ outputs
 def _nearest_existing(path: Path) -> Path:
     probe = path.absolute()

@@ -30,6 +30,11 @@ from mock_hw.emulator import EmulatorSettings, Khepera3Emulator
 from mock_hw.world import World
 
 
+def robot_seed(seed: int, index: int) -> int:
+    """The physics seed of the world's robot number ``index`` (from 0) under ``seed``."""
+    return int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
+
+
 class SharedClockEmulator(Khepera3Emulator):
     """An emulator whose robot can be brought to the current time from outside."""
 
@@ -80,9 +85,9 @@ class MultiRobotWorld:
         self.detector = detector or DetectorModel(range_m=world.detection_range_m)
         self.emulators: dict[str, SharedClockEmulator] = {}
         for index, spec in enumerate(world.robots):
-            robot_seed = int(np.random.SeedSequence([seed, index]).generate_state(1)[0])
             self.emulators[spec.robot_id] = SharedClockEmulator(
-                world, spec.robot_id, settings=settings, seed=robot_seed, clock=self.clock)
+                world, spec.robot_id, settings=settings, seed=robot_seed(seed, index),
+                clock=self.clock)
         self._rng = np.random.default_rng([seed, len(world.robots), 7])
 
     def poses(self) -> tuple[float, dict[str, np.ndarray]]:

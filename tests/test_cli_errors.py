@@ -34,7 +34,8 @@ INPUTS = {
     "robot_bad_key.toml": GOOD_ROBOT.replace("[state]", "[state]\ndirectory = 'x'").encode(),
     "a_file": b"x\n",
     "robot.toml": GOOD_ROBOT.encode(),
-    "bad.clock": b"polyslam-clock-1" + b"\xff" * 8,  # the magic, then a NaN
+    "bad.clock": b"polyslam-clock-2" + b"\xff" * 8 + bytes(24),  # the magic, then a NaN
+    "clocks/r1.clock": b"x\n",  # mock-world --sim-clock clocks: r1's is not a clock
     "status.json": json.dumps({"format": "polyslam-status", "version": 1}).encode(),
     "empty.log": b"",
     "team.key": b"%064x\n" % 7,
@@ -149,10 +150,15 @@ CASES = [
     ("status-not-json", ["status", "--file", "a_file"], "a_file: cannot read the status"),
     ("mock-serial-sim-clock-a-file", ["mock-serial", "--robot", "r1", "--sim-clock", "a_file"],
      "--sim-clock: 'a_file' exists and is not a clock file"),
+    ("mock-world-sim-clock-a-file", ["mock-world", "--key", "team.key", "--sim-clock",
+                                     "a_file"], "--sim-clock: 'a_file' is not a directory"),
+    ("mock-world-sim-clock-not-a-clock", ["mock-world", "--key", "team.key", "--sim-clock",
+                                          "clocks"],
+     "--sim-clock: 'clocks/r1.clock' exists and is not a clock file"),
     ("run-sim-clock-missing", ["run", "--config", "robot.toml", "--sim-clock", "no.clock"],
      "no.clock: cannot open the clock file"),
     ("run-sim-clock-a-file", ["run", "--config", "robot.toml", "--sim-clock", "a_file"],
-     "a_file: not a polyslam clock file (size 2, expected 24)"),
+     "a_file: not a polyslam clock file (size 2, expected 48)"),
     ("run-sim-clock-nan", ["run", "--config", "robot.toml", "--sim-clock", "bad.clock"],
      "bad.clock: the clock reads nan, not a finite time"),
 ]

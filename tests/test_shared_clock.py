@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import subprocess
 import sys
@@ -59,9 +60,12 @@ def test_create_replaces_a_clock_file_whole(tmp_path):
 
 @pytest.mark.parametrize("content, problem", [
     (None, "cannot open the clock file: No such file or directory"),
-    (b"x\n", "not a polyslam clock file (size 2, expected 24)"),
-    (b"not-a-clock-file" + bytes(8), "not a polyslam clock file (bad magic)"),
-    (b"polyslam-clock-1" + b"\xff" * 8, "the clock reads nan, not a finite time"),
+    (b"x\n", "not a polyslam clock file (size 2, expected 48)"),
+    (b"not-a-clock-file" + bytes(32), "not a polyslam clock file (bad magic)"),
+    (b"polyslam-clock-1" + bytes(32), "not a polyslam clock file (bad magic)"),  # version 1
+    (b"polyslam-clock-2" + b"\xff" * 8 + bytes(24), "the clock reads nan, not a finite time"),
+    (b"polyslam-clock-2" + bytes(8) + b"\xff" * 8 + bytes(16),
+     "the clock's limit or target is nan, not a time"),
 ])
 def test_a_file_that_is_not_a_clock_is_refused_by_name(tmp_path, content, problem):
     path = tmp_path / "clock"
@@ -72,6 +76,43 @@ def test_a_file_that_is_not_a_clock_is_refused_by_name(tmp_path, content, proble
     assert str(err.value) == f"{path}: {problem}"
     if content is not None:
         assert path.read_bytes() == content  # left as it was
+
+
+def test_a_sleep_past_the_limit_waits_for_it_and_writes_its_target_first(tmp_path):
+    path = tmp_path / "clock"
+    with SharedClock.create(path, limit_s=0.5) as daemon, SharedClock.open(path) as world:
+        daemon.sleep(0.25)  # within the limit: at once
+        assert world.monotonic() == world.target_s == 0.25
+        assert world.released_wall_s == math.inf  # nobody noted a release
+        sleeper = threading.Thread(target=daemon.sleep, args=(1.0,))
+        sleeper.start()
+        while world.target_s != 1.25:  # the promise comes before the wait
+            sleeper.join(0.001)
+        assert world.monotonic() == 0.25 and sleeper.is_alive()
+        world.note_released(123.0)
+        world.set_limit(2.0)
+        sleeper.join(30)
+        assert not sleeper.is_alive()
+        assert world.monotonic() == 1.25 and daemon.released_wall_s == 123.0
+        world.leave()
+        assert daemon.target_s == math.inf
+        for bad in (float("nan"),):
+            with pytest.raises(ValueError):
+                world.set_limit(bad)
+        with pytest.raises(ValueError):
+            world.set_target(math.inf)
+
+
+def test_wake_ends_a_held_sleep_with_the_time_unmoved(tmp_path):
+    with SharedClock.create(tmp_path / "clock", limit_s=0.0) as clock:
+        sleeper = threading.Thread(target=clock.sleep, args=(1.0,))
+        sleeper.start()
+        clock.wake()  # before or during the wait: it ends
+        sleeper.join(30)
+        assert not sleeper.is_alive() and clock.monotonic() == 0.0
+        clock.set_limit(math.inf)
+        clock.sleep(1.0)  # the wake was used up
+        assert clock.monotonic() == 1.0
 
 
 def exchange_in_lockstep(path) -> tuple[list[bytes], list[float]]:

@@ -1,8 +1,12 @@
 """End to end: three ``polyslam run`` daemons and ``polyslam mock-world``: four processes.
 
-mock-world emulates r1, r2, r3 (time x20, no byte pacing) and publishes their detections;
-each daemon (``polyslam run`` with a ``[team]`` table in its config, period 50 ms = one
-emulated second) drives and maps, and r1 and r2 meet; r3 is in another room.
+mock-world emulates r1, r2, r3 (no byte pacing) and publishes their detections; each
+daemon (``polyslam run`` with a ``[team]`` table in its config, period one emulated second)
+drives and maps, and r1 and r2 meet; r3 is in another room.  Each robot runs on simulated
+time, a clock of its own shared with its daemon (``mock-world --sim-clock DIR``, ``run
+--sim-clock FILE``; docs/team-link.md, "On simulated time"): what each robot does, what
+mock-world detects and when each daemon handles a teammate's message are functions of the
+bytes exchanged, not of the machine's load (the same final state, run after run).
 Zenoh peers on loopback TCP, multicast scouting off, every wait bounded, every process
 killed at the end.  Results are read the way an operator would: the step log's rendezvous
 records and the status file.
@@ -33,11 +37,9 @@ from firmware_bridge.daemon.steplog import read_log  # noqa: E402
 HERE = Path(__file__).parent
 SCALE = 20
 # r1 and r2 drive 1.8 m straight towards each other (contact from about step 25, 0.4 m apart
-# at step 36), then turn on the spot; r3 turns in a room of its own.  Nothing before the
-# contact depends on when a daemon's command reaches its robot: on a loaded machine a late
-# period shifts a switch of command by up to a period (10 deg of turn at x20), and a turn
-# *before* the drive aimed the robots past each other (no contact in 3 of 4 runs with a
-# CPU-bound process beside them).
+# at step 36), then turn on the spot; r3 turns in a room of its own.  (On the wall clock, a
+# turn *before* the drive aimed the robots past each other on a loaded machine: a late
+# period shifted the switch of command.  On simulated time nothing is late.)
 WORLD = """
 name = "meet"
 period_s = 1.0
@@ -95,33 +97,43 @@ _RUN_LATEST_STEP = (
 
 def run_team(tmp_path: Path, world_arg: str, schedule_file: str, timeout_s: float,
              scale: float = SCALE, detect_period_ms: float = 50, seed: int = 0,
-             pairing: str = "detection-time", slam_extra: str = "") -> None:
+             pairing: str = "detection-time", slam_extra: str = "",
+             sim_clock: bool = False) -> None:
     """mock-world on ``world_arg`` (noise ``seed``) plus one ``polyslam run`` per robot,
-    all to the end, ``scale`` emulated seconds per real second."""
+    all to the end, ``scale`` emulated seconds per real second (with ``sim_clock``: each
+    robot on simulated time, its own clock, at most ``scale`` times the wall clock)."""
     key = write_key(tmp_path / "team.key")
     ports = {name: free_port() for name in ("world", "r1", "r2", "r3")}
     procs: list[subprocess.Popen] = []
+    clocks = tmp_path / "clocks"
+    time_args = ["--start-together"]
+    if sim_clock:
+        clocks.mkdir()
+        time_args = ["--sim-clock", str(clocks)]
     try:
         mock = subprocess.Popen(
             [sys.executable, "-m", "firmware_bridge.cli", "mock-world", "--world", world_arg,
              "--team", TEAM, "--key", str(key), "--listen", f"tcp/127.0.0.1:{ports['world']}",
              "--no-multicast-scouting", "--no-pace", "--time-scale", str(scale),
-             "--detect-period-ms", str(detect_period_ms), "--seed", str(seed),
-             "--start-together"],
+             "--detect-period-ms", str(detect_period_ms), "--seed", str(seed), *time_args],
             stdout=subprocess.PIPE, stderr=open(tmp_path / "world.err", "w"), text=True)
         procs.append(mock)
         announced, _ = lines_of(mock)
-        devices = {}
+        devices, clock_files = {}, {}
         while len(devices) < 3:
             item = announced.get(timeout=20)
             devices[item["robot"]] = item["device"]
+            clock_files[item["robot"]] = item.get("clock")
         daemons = {}
         for rid, device in devices.items():
             robot = tmp_path / f"{rid}.toml"
             connect = [f"tcp/127.0.0.1:{p}" for n, p in ports.items() if n != rid]
+            # on simulated time: periods of the world's 1 s, and a serial timeout that no
+            # loaded machine reaches (a timeout would wait on the wall clock)
+            serial_timeout_s, period_s = (10.0, 1.0) if sim_clock else (0.03, 1.0 / scale)
             robot.write_text(
-                f'robot_id = "{rid}"\n[serial]\nurl = "{device}"\ntimeout_s = 0.03\n'
-                f'[loop]\nperiod_s = {1.0 / scale}\nreconnect_interval_s = 0.05\n'
+                f'robot_id = "{rid}"\n[serial]\nurl = "{device}"\ntimeout_s = {serial_timeout_s}\n'
+                f'[loop]\nperiod_s = {period_s}\nreconnect_interval_s = 0.05\n'
                 f'[motion]\nplan = "schedule"\nschedule_file = "{schedule_file}"\n'
                 f'[state]\ndir = "state-{rid}"\nsnapshot_every = 50\n'
                 f'[slam]\nmetres_per_count = 3.068e-5\n{slam_extra}'
@@ -131,8 +143,9 @@ def run_team(tmp_path: Path, world_arg: str, schedule_file: str, timeout_s: floa
             with open(tmp_path / f"{rid}.err", "w") as err:
                 run = ["-m", "firmware_bridge.cli"] if pairing == "detection-time" \
                     else ["-c", _RUN_LATEST_STEP]
+                sim_args = ["--sim-clock", clock_files[rid]] if sim_clock else []
                 proc = subprocess.Popen(
-                    [sys.executable, *run, "run", "--config", str(robot)],
+                    [sys.executable, *run, "run", "--config", str(robot), *sim_args],
                     stdout=subprocess.DEVNULL, stderr=err, text=True)
             procs.append(proc)
             daemons[rid] = proc
@@ -172,6 +185,13 @@ def final_map_error(tmp_path: Path, rid: str) -> float:
     return nu
 
 
+def snapshot_digest(tmp_path: Path, rid: str) -> str:
+    from slam_core import snapshot
+
+    state = tmp_path / f"state-{rid}" / "snapshot.bin"
+    return snapshot.decode(state.read_bytes())[1]["digest"][:16]
+
+
 def transform_error(record: dict, rid: str, peer: str, world_name: str = "paper-ideal"
                     ) -> tuple[float, float]:
     """(heading error rad, position error m) of a rendezvous record's transform
@@ -191,8 +211,8 @@ def test_three_daemons_and_mock_world_exchange_maps_where_robots_meet(tmp_path: 
     world.write_text(WORLD)
     # the link is under test: in this world a robot's landmarks explain few later readings
     # before the meeting (none is confirmed, slam_core/lifecycle.py), so send them all
-    run_team(tmp_path, str(world), "meet.toml", timeout_s=60,
-             slam_extra="exchange_confirmed_only = false\n")
+    run_team(tmp_path, str(world), "meet.toml", timeout_s=60, scale=10, detect_period_ms=200,
+             slam_extra="exchange_confirmed_only = false\n", sim_clock=True)
     status = {rid: json.loads((tmp_path / f"state-{rid}" / "status.json").read_text())
               for rid in ("r1", "r2", "r3")}
     for rid in ("r1", "r2"):
@@ -203,6 +223,7 @@ def test_three_daemons_and_mock_world_exchange_maps_where_robots_meet(tmp_path: 
         assert completed[0]["applied"] and completed[0]["received"] > 0
         assert completed[0]["created"] + completed[0]["merged"] > 0
         assert status[rid]["stop_reason"] == "plan finished" and plan_rows(status[rid]) >= 106
+        assert status[rid]["counters"]["timeouts"] == 0
         stats = status[rid]["team"]["peers"][peer]["rendezvous"]
         assert stats["entries_sent"] > 0 and stats["entries_received"] > 0
     assert not rendezvous_records(tmp_path / "state-r3")
@@ -221,36 +242,37 @@ def world_contacts(tmp_path: Path) -> dict[str, int]:
 
 # The bound is what one run of the in-process team simulation gives in the paper arena
 # with the noise the filter models (paper-ideal, 100 seeds, issue 12's measurement): nu
-# 0.036-0.039 m mean, p95 0.076-0.087 m; a daemon run is one more such draw (its noise
-# depends on its serial timing).  Measured here: docs/team-link.md, "Timing".  Before
+# 0.036-0.039 m mean, p95 0.076-0.087 m; a daemon run is one more such draw, on simulated
+# time the same one in every run (seed 0: 0.048 / 0.020 / 0.055 m for r1 / r2 / r3; kept at
+# the p95-based bound, not tightened to that one draw, so that a change of the estimator's
+# defaults that stays within the simulation's spread passes).  Measured here:
+# docs/team-link.md, "Timing" and "On simulated time".  Before
 # detections were paired with the poses of their time, r2 reached 0.077-0.082 m on the
 # old, noiseless-odometry arena whose simulation gave 0.021-0.025 m (bound 0.06 then).
 MAP_ERROR_BOUND_M = 0.12
 
 
 def test_paper_arena_robots_that_meet_exchange_maps(tmp_path: Path):
-    """The issue's end-to-end case: the paper arena, 200 steps at x2 in four processes.
+    """The issue's end-to-end case: the paper arena, 200 steps in four processes.
 
     In the simulation r2 and r3 meet (steps 148-165, 0.89 m at the closest) and r1 passes
     r2 1.81 m apart, outside the detection range (1.5 m).  Each detection is paired with
-    the poses of its own time (docs/team-link.md), so neither the detector's rate nor the
-    machine's load moves the transform.  What load still moves is the robots' true paths:
-    a command reaches its robot late by the period's lateness (hundreds of ms with a
-    CPU-bound process beside four processes on two cores), and at a schedule's switch that
-    is emulated seconds of the previous command; a serial timeout freezes a step.  So who
-    meets whom is read from the world: every pair that mock-world saw in mutual contact for
-    at least 2 s (real) must have exchanged both ways, every rendezvous must be with a robot
-    the world showed, and at least one exchange must have happened.  x2 (was x5, and x10
-    before): a late command, or serial I/O of 20-130 ms a period under that load, is that
-    many times longer in emulated time; at x5 one run at load ~6 drifted so far from the
-    plan that r2 and r3 never came within detection range.  At x2: 8 of 8 with a CPU-bound
-    process beside it, ~104 s a run.
+    the poses of its own time (docs/team-link.md).  On the wall clock the machine's load
+    moved the robots' true paths (a late command is emulated seconds of the previous one;
+    r1's map error once 0.1233 m at load ~12); on simulated time (at most x5 the wall
+    clock, ~55 s a run) it does not: the robots' paths, the detections and the daemons'
+    final states are the same in every run (docs/team-link.md, "On simulated time").  Who
+    meets whom is still read from the world: every pair that mock-world saw in mutual
+    contact for at least 4 s (20 detections, one per 0.2 s of simulated time) must have
+    exchanged both ways, every rendezvous must be with a robot the world showed, and at
+    least one exchange must have happened.
     """
-    run_team(tmp_path, "paper-ideal", "paper", timeout_s=300, scale=2, detect_period_ms=100)
+    run_team(tmp_path, "paper-ideal", "paper", timeout_s=300, scale=5, detect_period_ms=200,
+             sim_clock=True)
     status = {rid: json.loads((tmp_path / f"state-{rid}" / "status.json").read_text())
               for rid in ("r1", "r2", "r3")}
     contacts = world_contacts(tmp_path)
-    print(f"contacts (detections published, 10 per second): {contacts}")
+    print(f"contacts (detections published, 5 per simulated second): {contacts}")
     records = {rid: rendezvous_records(tmp_path / f"state-{rid}") for rid in status}
     exchanged = 0
     for rid, peer in itertools.permutations(status, 2):
@@ -275,9 +297,14 @@ def test_paper_arena_robots_that_meet_exchange_maps(tmp_path: Path):
             assert record["outcome"] != "integration-failed", record
     for rid in ("r1", "r2", "r3"):
         assert status[rid]["stop_reason"] == "plan finished" and plan_rows(status[rid]) >= 200
+        # on simulated time: no period missed, no serial timeout (it would wait on the wall
+        # clock and break the lockstep)
+        assert status[rid]["counters"]["timeouts"] == status[rid]["counters"]["overruns"] == 0
         nu = final_map_error(tmp_path, rid)
         io = sorted(r["io_ms"] for _, r in read_log(tmp_path / f"state-{rid}" / "steps.log")
                     .records if r.get("t") == "step")
-        print(f"{rid}: map error {nu:.3f} m (serial I/O per period median {io[len(io) // 2]:.1f} "
-              f"ms, max {io[-1]:.1f} ms; overruns {status[rid]['timing']['overruns']})")
+        digest = snapshot_digest(tmp_path, rid)  # the same in every run on simulated time
+        print(f"{rid}: map error {nu:.3f} m, snapshot digest {digest} (serial I/O per period "
+              f"median {io[len(io) // 2]:.1f} ms, max {io[-1]:.1f} ms; overruns "
+              f"{status[rid]['timing']['overruns']})")
         assert nu < MAP_ERROR_BOUND_M, rid

@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Any
 
 from firmware_bridge.cli_args import (
     UsageError,
+    clock_file,
     non_negative_float,
     non_negative_int,
     positive_float,
@@ -60,23 +61,6 @@ def _link_path(text: str) -> Path:
     return path
 
 
-def _clock_path(text: str) -> Path:
-    """--sim-clock FILE: a new file, or an old clock file, in an existing directory."""
-    from mock_hw.clock import ClockFileError, SharedClock
-
-    path = Path(text)
-    if path.exists() or path.is_symlink():
-        try:
-            SharedClock.open(path).close()
-        except ClockFileError:
-            raise argparse.ArgumentTypeError(f"{text!r} exists and is not a clock file "
-                                             "(refusing to replace it)") from None
-    if not path.absolute().parent.is_dir():
-        raise argparse.ArgumentTypeError(f"directory {str(path.absolute().parent)!r} "
-                                         "does not exist")
-    return path
-
-
 def _firmware(text: str) -> FirmwareVersion:
     from drivers.units import FirmwareVersion
 
@@ -109,7 +93,7 @@ def register(sub: Any) -> None:
                         help="firmware processing time before each reply (default: 0)")
     parser.add_argument("--link", metavar="PATH", default=None, type=_link_path,
                         help="keep a symbolic link at PATH pointing to the current device")
-    parser.add_argument("--sim-clock", metavar="FILE", default=None, type=_clock_path,
+    parser.add_argument("--sim-clock", metavar="FILE", default=None, type=clock_file,
                         help="run on simulated time kept in FILE (created; replaced if it is "
                              "a clock file already) instead of the wall clock")
     faults = parser.add_argument_group("fault injection (probability per reply)")

@@ -11,11 +11,23 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from firmware_bridge.cli_args import non_negative_int
+from firmware_bridge.cli_args import UsageError, clock_file, non_negative_int
+
+if TYPE_CHECKING:
+    from firmware_bridge.teamlink.link import TeamLink
+    from mock_hw.clock import SharedClock
+    from mock_hw.detector import Detection, DetectorModel
+    from mock_hw.lockstep_world import LockstepWorld
+    from mock_hw.pty_server import PtyServer
+    from mock_hw.team_world import MultiRobotWorld
+    from mock_hw.world import World
 
 log = logging.getLogger(__name__)
+
+#: Wall-clock period of the simulated-time loop (detections, clock limits), s.
+_SIM_TICK_S = 0.002
 
 DESCRIPTION = """\
 Run one simulated world with all of its robots.  Each robot is an emulated Khepera III on
@@ -27,6 +39,18 @@ the world's detector noise) is published on polyslam/<team>/<robot>/detections, 
 authenticated envelope of docs/team-link.md.  Its time_s is the wall-clock instant of the
 poses it was computed from (not when it was sent), so a robot can pair it with its own
 pose of that instant.  Serves until SIGINT or SIGTERM; exit 0.
+
+With --sim-clock DIR every robot runs on simulated time instead of the wall clock, on a
+clock of its own: DIR/<robot>.clock (created; its path in the robot's JSON line, "clock"),
+followed by that robot's `polyslam run --sim-clock FILE` in lockstep (as `polyslam
+mock-serial --sim-clock`), so each robot's path is a function of the bytes its daemon sent,
+however loaded the machine.  Detections are then computed every --detect-period-ms of
+simulated time, at the instants both robots' motions have been decided past (a sleeping
+daemon sends nothing before its wake-up), and stamped with that simulated instant.  No
+robot's daemon starts a period before every daemon has ended its previous one and all are
+on the team link, and the clocks move at most --time-scale simulated seconds per wall-clock
+second: the team link's messages have that much wall time to arrive before the next
+period.  For tests of the whole stack, never on a robot.
 """
 
 EPILOG = """\
@@ -50,7 +74,8 @@ def register(sub: Any) -> None:
     p.add_argument("--world", metavar="FILE", default=None,
                    help="world TOML file or packaged world name (default: paper)")
     p.add_argument("--time-scale", type=_positive, default=1.0, metavar="X",
-                   help="emulated seconds per real second (default: 1)")
+                   help="emulated seconds per real second; with --sim-clock the most "
+                        "(default: 1)")
     p.add_argument("--seed", type=non_negative_int, default=0, metavar="S", help="noise seed (default: 0)")
     p.add_argument("--team", default="polyslam", metavar="NAME",
                    help="team name (default: polyslam)")
@@ -65,7 +90,8 @@ def register(sub: Any) -> None:
     p.add_argument("--id", default="world", metavar="ID",
                    help="sender id of the detections on the team link (default: world)")
     p.add_argument("--detect-period-ms", type=_positive, default=100.0, metavar="MS",
-                   help="time between detection checks, wall clock (default: 100)")
+                   help="time between detection checks, wall clock; with --sim-clock "
+                        "simulated time (default: 100)")
     p.add_argument("--pace", action=argparse.BooleanOptionalAction, default=True,
                    help="deliver serial bytes at the real 115200-baud rate (default: on)")
     p.add_argument("--start-together", action="store_true",
@@ -73,14 +99,23 @@ def register(sub: Any) -> None:
                         "host has written to it and is on the team link, then switch them all "
                         "on at once: their daemons' plans start within a reconnect interval "
                         "of each other")
+    p.add_argument("--sim-clock", type=_clock_dir, default=None, metavar="DIR",
+                   help="run every robot on simulated time, its clock in DIR/<robot>.clock "
+                        "(see above; the robots start together, as with --start-together)")
     p.set_defaults(handler=run)
+
+
+def _clock_dir(text: str) -> Path:
+    """--sim-clock DIR: an existing directory."""
+    path = Path(text)
+    if not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is not a directory")
+    return path
 
 
 def run(args: argparse.Namespace) -> int:
     # imported here: every polyslam command (the daemon too) registers this one
-    from firmware_bridge.teamlink.config import TeamLinkConfig, Topic
-    from firmware_bridge.teamlink.detection import PeerDetection
-    from firmware_bridge.teamlink.errors import TeamLinkError
+    from firmware_bridge.teamlink.config import TeamLinkConfig
     from firmware_bridge.teamlink.link import TeamLink
     from mock_hw.emulator import EmulatorSettings
     from mock_hw.pty_server import PtyServer
@@ -91,28 +126,39 @@ def run(args: argparse.Namespace) -> int:
     cfg = TeamLinkConfig(team=args.team, robot_id=args.id, key_file=args.key,
                          listen=tuple(args.listen), connect=tuple(args.connect),
                          multicast_scouting=args.multicast_scouting, detections="none")
+    clocks = _create_clocks(args.sim_clock, world) if args.sim_clock is not None else None
     link = TeamLink(cfg)  # TeamKeyError (exit status 2) before anything is served
-    sim = MultiRobotWorld(world, settings=EmulatorSettings(time_scale=args.time_scale,
-                                                           pace=args.pace), seed=args.seed)
+    sim: MultiRobotWorld | LockstepWorld
+    if clocks is None:
+        sim = MultiRobotWorld(world, settings=EmulatorSettings(time_scale=args.time_scale,
+                                                               pace=args.pace), seed=args.seed)
+    else:
+        from mock_hw.lockstep_world import LockstepWorld
+
+        sim = LockstepWorld(world, clocks, settings=EmulatorSettings(pace=args.pace),
+                            seed=args.seed, sample_period_s=args.detect_period_ms / 1000.0,
+                            time_scale=args.time_scale)
     stop = threading.Event()
     print_lock = threading.Lock()
 
     def announcer(robot: str):
         def announce(path: str) -> None:
+            line = {"robot": robot, "device": path}
+            if clocks is not None:
+                line["clock"] = str(clocks[robot].path)
             with print_lock:
-                print(json.dumps({"robot": robot, "device": path}), flush=True)
+                print(json.dumps(line), flush=True)
         return announce
 
     powered = threading.Event()
-    if not args.start_together:
-        powered.set()
+    if not args.start_together or clocks is not None:
+        powered.set()  # on simulated clocks the robots start together anyway (held at 0)
     servers = {rid: PtyServer(emu, on_device=announcer(rid), powered=powered)
                for rid, emu in sim.emulators.items()}
     threads: list[threading.Thread] = []
     previous = {sig: signal.signal(sig, lambda *_: stop.set())
                 for sig in (signal.SIGINT, signal.SIGTERM)}
-    published = 0
-    by_pair: dict[str, int] = {}
+    publisher = _Publisher(link, sim.detector)
     try:
         for server in servers.values():
             server.open()
@@ -121,35 +167,14 @@ def run(args: argparse.Namespace) -> int:
             thread = threading.Thread(target=server.serve_forever, name=f"pty-{rid}", daemon=True)
             thread.start()
             threads.append(thread)
-        period_s = args.detect_period_ms / 1000.0
-        while not powered.is_set() and not stop.is_set():
-            if all(server.unpowered_bytes for server in servers.values()) \
-                    and set(servers) <= link.alive_peers():
-                powered.set()  # every robot's host is trying: all on at this instant
-                log.info("mock-world: every robot's host is there; all switched on")
-            else:
-                stop.wait(0.005)
-        next_check = time.monotonic()
-        while not stop.is_set():
-            snap = sim.snapshot()
-            # the emulators' clock is the system's monotonic one (scaled inside each
-            # emulator: emulated time = time_scale x elapsed): its instant on the wall clock
-            taken_s = time.time() - (sim.clock.monotonic() - snap.clock_s)
-            for robot, peer, det in snap.detections:
-                msg = PeerDetection(robot=robot, peer=peer, range_m=det.range_m,
-                                    bearing_rad=det.bearing_rad,
-                                    range_std_m=sim.detector.range_std_m,
-                                    bearing_std_rad=sim.detector.bearing_std_rad,
-                                    time_s=taken_s)
-                try:
-                    link.send(Topic.DETECTIONS, msg)
-                    published += 1
-                    by_pair[f"{robot}>{peer}"] = by_pair.get(f"{robot}>{peer}", 0) + 1
-                except TeamLinkError as err:
-                    log.warning("mock-world: cannot publish a detection: %s", err)
-            next_check += period_s
-            stop.wait(max(0.0, next_check - time.monotonic()))
+        if clocks is None:
+            _serve_wall_clock(sim, servers, powered, link, publisher, stop,
+                              args.detect_period_ms / 1000.0)
+        else:
+            _serve_simulated_time(sim, link, publisher, stop)
     finally:
+        if clocks is not None:
+            sim.release_all()  # no daemon stays held by a world that is gone
         for server in servers.values():
             server.stop()
         for thread in threads:
@@ -162,6 +187,89 @@ def run(args: argparse.Namespace) -> int:
     requests = sum(len(emu.log) for emu in sim.emulators.values())
     counters = link.counters()
     print(f"polyslam mock-world: {len(servers)} robots, {requests} serial requests, "
-          f"{published} detections published ({counters.bytes_sent} bytes; by pair: "
-          f"{json.dumps(dict(sorted(by_pair.items())))})", file=sys.stderr)
+          f"{publisher.published} detections published ({counters.bytes_sent} bytes; by pair: "
+          f"{json.dumps(dict(sorted(publisher.by_pair.items())))})", file=sys.stderr)
     return 0
+
+
+def _create_clocks(directory: Path, world: World) -> dict[str, SharedClock]:
+    """DIR/<robot>.clock for every robot, held at time 0 (limit 0)."""
+    from mock_hw.clock import SharedClock
+
+    paths = {spec.robot_id: directory / f"{spec.robot_id}.clock" for spec in world.robots}
+    for path in paths.values():
+        try:
+            clock_file(str(path))
+        except argparse.ArgumentTypeError as err:
+            raise UsageError(f"--sim-clock: {err}") from None
+    try:
+        return {rid: SharedClock.create(path, limit_s=0.0) for rid, path in paths.items()}
+    except OSError as err:
+        raise UsageError(f"--sim-clock: cannot create the clock file: "
+                         f"{err.strerror or err}: {err.filename}") from None
+
+
+class _Publisher:
+    """Detections onto the team link, counted per ordered pair."""
+
+    def __init__(self, link: TeamLink, detector: DetectorModel) -> None:
+        self.link, self.detector = link, detector
+        self.published = 0
+        self.by_pair: dict[str, int] = {}
+
+    def publish(self, robot: str, peer: str, det: Detection, time_s: float) -> None:
+        from firmware_bridge.teamlink.config import Topic
+        from firmware_bridge.teamlink.detection import PeerDetection
+        from firmware_bridge.teamlink.errors import TeamLinkError
+
+        msg = PeerDetection(robot=robot, peer=peer, range_m=det.range_m,
+                            bearing_rad=det.bearing_rad, range_std_m=self.detector.range_std_m,
+                            bearing_std_rad=self.detector.bearing_std_rad, time_s=time_s)
+        try:
+            self.link.send(Topic.DETECTIONS, msg)
+        except TeamLinkError as err:
+            log.warning("mock-world: cannot publish a detection: %s", err)
+            return
+        self.published += 1
+        self.by_pair[f"{robot}>{peer}"] = self.by_pair.get(f"{robot}>{peer}", 0) + 1
+
+
+def _serve_wall_clock(sim: MultiRobotWorld, servers: dict[str, PtyServer],
+                      powered: threading.Event, link: TeamLink, publisher: _Publisher,
+                      stop: threading.Event, period_s: float) -> None:
+    """The robots on the wall clock: detections of the poses every ``period_s``."""
+    while not powered.is_set() and not stop.is_set():
+        if all(server.unpowered_bytes for server in servers.values()) \
+                and set(servers) <= link.alive_peers():
+            powered.set()  # every robot's host is trying: all on at this instant
+            log.info("mock-world: every robot's host is there; all switched on")
+        else:
+            stop.wait(0.005)
+    next_check = time.monotonic()
+    while not stop.is_set():
+        snap = sim.snapshot()
+        # the emulators' clock is the system's monotonic one (scaled inside each
+        # emulator: emulated time = time_scale x elapsed): its instant on the wall clock
+        taken_s = time.time() - (sim.clock.monotonic() - snap.clock_s)
+        for robot, peer, det in snap.detections:
+            publisher.publish(robot, peer, det, taken_s)
+        next_check += period_s
+        stop.wait(max(0.0, next_check - time.monotonic()))
+
+
+def _serve_simulated_time(sim: LockstepWorld, link: TeamLink, publisher: _Publisher,
+                          stop: threading.Event) -> None:
+    """The robots on their own clocks: held at 0 until every robot's daemon is on the team
+    link, then released period by period (:meth:`LockstepWorld.release`), each detection
+    published before any clock may pass its instant."""
+    while not set(sim.clocks) <= link.alive_peers() and not stop.is_set():
+        stop.wait(0.005)
+    log.info("mock-world: every robot's daemon is on the team link; simulated time runs")
+    last = time.monotonic()
+    while not stop.is_set():
+        for d in sim.new_detections():
+            publisher.publish(d.robot, d.peer, d.detection, d.time_s)
+        now = time.monotonic()
+        sim.release(now - last, now)
+        last = now
+        stop.wait(_SIM_TICK_S)

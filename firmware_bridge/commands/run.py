@@ -42,8 +42,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_rerun_option(p)
     p.add_argument("--sim-clock", metavar="FILE", type=Path, default=None,
                    help="follow the simulated time in FILE (made by `polyslam mock-serial "
-                        "--sim-clock`) instead of the wall clock: for tests of the whole "
-                        "stack against the emulator, never on a robot")
+                        "--sim-clock` or `polyslam mock-world --sim-clock DIR`) instead of "
+                        "the wall clock, the team link's detections and rendezvous timing "
+                        "too: for tests of the whole stack against the emulator, never on a "
+                        "robot")
     p.add_argument("--check", action="store_true",
                    help="only validate the configuration and the team key file, print a "
                         "summary and exit")
@@ -97,6 +99,7 @@ def run(args: argparse.Namespace) -> int:
         if live is not None:
             live.close(daemon.slam)
         if clock is not None:
+            clock.leave()  # a mock-world barrier stops waiting for this robot
             clock.close()
     print(f"polyslam run: {cfg.robot_id} stopped at step {daemon.slam.step_count} ({reason})",
           file=sys.stderr)

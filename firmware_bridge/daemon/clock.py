@@ -50,3 +50,23 @@ class WakeableClock:
             for fd in (self._r, self._w):
                 with contextlib.suppress(OSError):
                     os.close(fd)
+
+
+class CountingCpuClock:
+    """A stand-in for the loop thread's CPU time on a simulated clock: every reading is
+    ``step_s`` later than the previous one.
+
+    A budget of CPU time per period (the team link's ``integration_slice_s``) then becomes
+    a count of readings, the same on any machine: with the default step (1 ms) a teammate's
+    map is integrated as if every unit of the work took 1 ms (three units a period in the
+    default 3 ms slice; a unit takes 1-20 ms on the development VM).  Real CPU time would
+    make the period an integration ends in depend on the machine and its load.
+    """
+
+    def __init__(self, step_s: float = 0.001) -> None:
+        self.step_s = step_s
+        self._readings = 0
+
+    def __call__(self) -> float:
+        self._readings += 1
+        return (self._readings - 1) * self.step_s

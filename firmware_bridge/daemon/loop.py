@@ -43,7 +43,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from firmware_bridge.daemon.clock import WakeableClock
+from firmware_bridge.daemon.clock import CountingCpuClock, WakeableClock
 from firmware_bridge.daemon.config import DaemonConfig
 from firmware_bridge.daemon.link import Observation, RobotLink
 from firmware_bridge.daemon.motion import STOP, WheelCommand, make_plan
@@ -177,7 +177,13 @@ class Daemon:
         if cfg.team is not None:  # a bad key file is refused here, before anything moves
             from firmware_bridge.teamlink.daemon_hook import TeamHook
 
-            self.team = TeamHook.from_config(cfg.team)
+            # on a simulated clock (tests) the detections are stamped with its time and the
+            # rendezvous' timeouts run on it, and a teammate's map is integrated one unit a
+            # period (CPU time would make the period it ends in the machine's)
+            simulated = {} if self._own_clock else {
+                "clock": self.clock.monotonic, "wall_clock": self.clock.monotonic,
+                "cpu_clock": CountingCpuClock()}
+            self.team = TeamHook.from_config(cfg.team, **simulated)
         self.counters = DaemonCounters()
         self.state = "starting"
         self.session = 1
@@ -479,8 +485,12 @@ class Daemon:
             self._timing[key].add(value)
         if self.team is not None:  # rendezvous traffic, never blocking (poll with timeout 0)
             # the step's pose is stamped with its time (the ranges'), for detections' times
-            for record in self.team.service(self.slam, pose_time_s=self._pose_at_s,
-                                            pose_window_s=obs.counts_window_s).records:
+            # on a coordinated simulated clock: only what teammates sent in earlier periods
+            # (received before this period was released), so the same in every run
+            released = getattr(self.clock, "released_wall_s", math.inf)
+            for record in self.team.service(
+                    self.slam, pose_time_s=self._pose_at_s, pose_window_s=obs.counts_window_s,
+                    received_before_s=released if math.isfinite(released) else None).records:
                 self._record(record)
         if slam.step_count % cfg.state.snapshot_every == 0:
             self._snapshot()

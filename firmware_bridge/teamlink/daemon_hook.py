@@ -137,17 +137,24 @@ class TeamHook:
         self.merges = 0
         self._local: deque[PeerDetection] = deque()
         self._waiting: deque[PeerDetection] = deque()
+        self._held: deque[Received | Presence] = deque()  # polled, for a later call
         self._max_waiting = 256
 
     @classmethod
     def from_config(cls, config: TeamLinkConfig, rendezvous: RendezvousConfig | None = None,
                     *, poses: PoseHistory | None = None, pairing: Pairing = "detection-time",
+                    clock: Callable[[], float] = time.monotonic,
+                    wall_clock: Callable[[], float] = time.time,
+                    cpu_clock: Callable[[], float] = time.thread_time,
                     **link_kwargs: Any) -> TeamHook:
         """A hook with a new link and a pose history (default :class:`PoseHistory`);
-        raises ``TeamKeyError`` for an unusable key file."""
+        raises ``TeamKeyError`` for an unusable key file.  ``clock`` and ``wall_clock`` are
+        the hook's (the rendezvous' timing, the detections' and poses' stamps), not the
+        link's (envelope times); ``cpu_clock`` measures the integration slices."""
         link = TeamLink(config, **link_kwargs)
-        return cls(link, Rendezvous(config.robot_id, rendezvous),
-                   poses=poses if poses is not None else PoseHistory(), pairing=pairing)
+        return cls(link, Rendezvous(config.robot_id, rendezvous, cpu_clock=cpu_clock),
+                   poses=poses if poses is not None else PoseHistory(), pairing=pairing,
+                   clock=clock, wall_clock=wall_clock)
 
     def open(self) -> TeamHook:
         self.link.open()
@@ -168,12 +175,16 @@ class TeamHook:
         self._local.append(det)
 
     def service(self, slam: PolySlam, now_s: float | None = None, *,
-                pose_time_s: float | None = None, pose_window_s: float = 0.0) -> HookReport:
+                pose_time_s: float | None = None, pose_window_s: float = 0.0,
+                received_before_s: float | None = None) -> HookReport:
         """Handle everything received since the last call; never waits for the network.
 
         ``pose_time_s``: when the step whose pose ``slam`` now holds read its encoders
         (this hook's monotonic clock), ``pose_window_s`` how long that reading took (the
         instant is somewhere inside it).  Recorded in :attr:`poses`.
+        ``received_before_s``: handle only what the link received before this instant of
+        its clock, the rest at a later call (on simulated time: what teammates sent in
+        earlier periods, not what they send in this one as we run).
         """
         t0 = time.perf_counter()
         cpu0 = self.rendezvous.cpu_clock()  # the slice budget covers the whole call's work
@@ -190,8 +201,12 @@ class TeamHook:
         while self._local:
             sent += self._send(self._detected(slam, self._local.popleft(), now))
         while processed < self.max_items:
-            item = self.link.poll(0.0)
+            item = self._held.popleft() if self._held else self.link.poll(0.0)
             if item is None:
+                break
+            if received_before_s is not None and received_before_s <= (
+                    item.at_s if isinstance(item, Presence) else item.received_s):
+                self._held.appendleft(item)  # and what came after it
                 break
             processed += 1
             if isinstance(item, Presence):
