@@ -288,7 +288,10 @@ def test_every_parameter_default_is_on_record():
     snapshot.VALUE_BEFORE_PARAMETER: a saved map lacking the parameter ran with the behaviour
     from before it.  When this fails: if the new parameter's default is not that behaviour
     (or a default changed), add the older value to VALUE_BEFORE_PARAMETER; then write the
-    defaults anew into tests/data/slam_config_defaults.json."""
+    defaults anew into tests/data/slam_config_defaults.json.  A changed default also
+    reaches the CARMEN replay's estimator unless firmware_bridge/carmen_replay.py's
+    REPLAY_ESTIMATOR pins it (as it pins reject_behind_confirmed = false): re-measure the
+    six logs (README "Results") or pin the old value there."""
     recorded = json.loads((Path(__file__).parent / "data" / "slam_config_defaults.json")
                           .read_text())
     now = snapshot.config_to_plain(SlamConfig())
