@@ -118,6 +118,40 @@ def test_later_echoes_reach_the_filter_and_the_log_replays_them(tmp_path):
         replay_log(path)
 
 
+def recommended_sonar_settings() -> dict:
+    """The commented [slam] lines deploy/robot.example.toml recommends for the ultrasound."""
+    import tomllib
+    example = Path(__file__).parents[1] / "deploy" / "robot.example.toml"
+    keys = ("echo_placement_iterations", "odometry_calibration", "calibration_consider")
+    lines = [line[2:].split("#")[0] for line in example.read_text().splitlines()
+             if line.startswith("# ") and line[2:].split(" ")[0] in keys]
+    settings = tomllib.loads("\n".join(lines))
+    assert sorted(settings) == sorted(keys), lines
+    return settings
+
+
+def test_the_recommended_sonar_configuration_runs_resumes_and_replays(tmp_path):
+    """The example config's best-measured sonar settings (echo placement, the odometry
+    calibration as consider states) on the honest emulator: a run, a restart from its
+    snapshot, and the step log replayed bit for bit across both sessions."""
+    slam = recommended_sonar_settings()
+    register_url_handler()
+    port = serial.serial_for_url("k3emu://paper?robot=r3&clock=virtual&pace=0&seed=2",
+                                 baudrate=115200, timeout=0.2)
+    make_daemon(make_config(tmp_path, loop={"max_steps": 80}, slam=slam), port).run()
+    cfg = make_config(tmp_path, loop={"max_steps": 160}, slam=slam)
+    second = make_daemon(cfg, port)
+    second.run()
+    ekf = second.slam.ekf
+    assert second.resumed_from == 80 and second.slam.step_count == 160
+    assert ekf.n_calibration == 3 and ekf.considered is not None
+    assert np.all(ekf.calibration == 0.0)  # considered: never estimated
+    assert second.slam.landmarks.count >= 3
+    result = replay_log(cfg.state.dir / "steps.log")
+    assert result.sessions == 2 and result.mismatches == []
+    assert result.digest == snapshot_digest(cfg)
+
+
 def test_resume_continues_the_map_and_the_schedule(tmp_path):
     port = open_port()
     first = make_daemon(make_config(tmp_path, loop={"max_steps": 60}), port)
