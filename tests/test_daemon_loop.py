@@ -9,6 +9,7 @@ import gc
 import json
 import logging
 import math
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -120,7 +121,6 @@ def test_later_echoes_reach_the_filter_and_the_log_replays_them(tmp_path):
 
 def recommended_sonar_settings() -> dict:
     """The commented [slam] lines deploy/robot.example.toml recommends for the ultrasound."""
-    import tomllib
     example = Path(__file__).parents[1] / "deploy" / "robot.example.toml"
     keys = ("echo_placement_iterations", "odometry_calibration", "calibration_consider")
     lines = [line[2:].split("#")[0] for line in example.read_text().splitlines()
