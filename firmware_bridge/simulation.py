@@ -52,9 +52,12 @@ class RobotRun:
     map_errors_m: np.ndarray = field(init=False)
     ate_rmse_m: float = field(init=False)
     coverage: float = field(init=False)
-    phantom_share: float = field(init=False)
-    """Share of the mapped length farther than 10 cm from every true boundary."""
     """Fraction of the true boundary within 5 cm of the map."""
+    phantom_share: float = field(init=False)
+    """Share of the mapped length farther than 10 cm from every true boundary (a wall
+    mapped 10-30 cm off by drift counts as well as one that is not there)."""
+    phantom_far_share: float = field(init=False)
+    """The same beyond 30 cm: walls that are not there."""
     final_error_m: float = field(init=False)
     """Position error at the last step (the loop-closure figure where the path is a loop)."""
     duplicated_wall_m: float = field(init=False)
@@ -85,6 +88,8 @@ class RobotRun:
         self.map_error_m, self.map_errors_m = metrics.map_error(
             self.map, distance_to_boundary, to_world)
         self.phantom_share = metrics.phantom_share(self.map, distance_to_boundary, to_world)
+        self.phantom_far_share = metrics.phantom_share(self.map, distance_to_boundary, to_world,
+                                                       beyond_m=0.30)
         self.coverage = float("nan")
         self.duplicated_wall_m, self.duplicated_walls = float("nan"), 0
         if boundary_points is not None:
@@ -104,6 +109,7 @@ class RobotRun:
             "landmarks": int(self.landmarks[-1]),
             "coverage": self.coverage,
             "phantom_share": self.phantom_share,
+            "phantom_far_share": self.phantom_far_share,
             "map_full_events": self.map_full_events,
             "updates": self.updates,
             "nis_per_dof": self.nis_sum / self.nis_dof if self.nis_dof else float("nan"),

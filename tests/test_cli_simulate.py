@@ -17,9 +17,9 @@ def test_single_robot_writes_plot_map_and_summary(tmp_path, capsys):
     r3 = data["robots"]["r3"]
     for key in ("nees_mean", "map_error_m", "ate_rmse_m", "step_ms_median", "step_ms_p99",
                 "landmarks", "true_start_pose", "dead_reckoning_ate_rmse_m",
-                "dead_reckoning_nees_mean", "phantom_share"):
+                "dead_reckoning_nees_mean", "phantom_share", "phantom_far_share"):
         assert key in r3, key
-    assert 0.0 <= r3["phantom_share"] < 0.5
+    assert 0.0 <= r3["phantom_far_share"] <= r3["phantom_share"] < 0.5
     # paper-ideal r3: nu 0.031 m mean, p95 0.057 m over 100 seeds (seed 4: 0.055 m); issue 12
     # made the encoders blind to slip (before: bound 0.05)
     assert r3["map_error_m"] < 0.08 and len(r3["true_start_pose"]) == 3

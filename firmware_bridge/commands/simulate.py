@@ -166,7 +166,7 @@ def run_team_mode(args: argparse.Namespace, world: World, config: SlamConfig,
         rob["rendezvous"] = float(np.mean([c.rendezvous for c in counters]))
         rob["single_robot"] = {k: alone["robots"][rid][k] for k in
                                ("nees_mean", "map_error_m", "ate_rmse_m", "landmarks", "coverage",
-                                "phantom_share")}
+                                "phantom_share", "phantom_far_share")}
         common = [j.common_error[rid] for j in jobs if rid in j.common_error]
         if common:
             rob["common_part"] = {
@@ -235,6 +235,7 @@ def summarize(runs: dict[str, list[RobotRun]], n_runs: int, seed: int) -> dict:
             "landmarks": float(np.mean([p["landmarks"] for p in per])),
             "coverage": float(np.mean([p["coverage"] for p in per])),
             "phantom_share": float(np.nanmean([p["phantom_share"] for p in per])),
+            "phantom_far_share": float(np.nanmean([p["phantom_far_share"] for p in per])),
             "final_error_m": float(np.mean([p["final_error_m"] for p in per])),
             "final_error_m_max": float(np.max([p["final_error_m"] for p in per])),
             "dead_reckoning_final_error_m": float(np.mean([p["dead_reckoning_final_error_m"]
