@@ -57,7 +57,7 @@ class _VersionAction(argparse.Action):
 def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     """The command line of every command, or with ``only`` (one of COMMAND_MODULES) of
     that command alone: each command's module is imported to register its options, which
-    a robot's ``polyslam run`` does not need before its first step (~15 ms CPU for all)."""
+    a robot's ``polyslam run`` does not need before its first step (~5 ms CPU here)."""
     common = verbosity_options()
     parser = OneLineParser(
         prog="polyslam", parents=[common],
