@@ -86,8 +86,11 @@ def test_a_sleep_past_the_limit_waits_for_it_and_writes_its_target_first(tmp_pat
         assert world.released_wall_s == math.inf  # nobody noted a release
         sleeper = threading.Thread(target=daemon.sleep, args=(1.0,))
         sleeper.start()
-        while world.target_s != 1.25:  # the promise comes before the wait
+        for _ in range(30_000):  # the promise comes before the wait (at most ~30 s)
+            if world.target_s == 1.25:
+                break
             sleeper.join(0.001)
+        assert world.target_s == 1.25
         assert world.monotonic() == 0.25 and sleeper.is_alive()
         world.note_released(123.0)
         world.set_limit(2.0)
