@@ -1192,35 +1192,6 @@ class PolySlam:
             slot = drop if moved == keep else keep
 
     # ------------------------------------------------------------------ external maps
-    def insert_external(self, fit: PolyFit, G_pose: np.ndarray, meas_var: float) -> str:
-        """Add a polynomial that did not come from this robot's sensors (a teammate's, already
-        expressed in this robot's start frame).
-
-        ``G_pose`` (3,) is dc0/dpose at the current pose estimate (the transform depends on
-        it), ``meas_var`` the variance of c0 from everything else (the sender's c0, its
-        pose, the detection, the refit).  Merged into an overlapping landmark when there is
-        one (Section 3.3), otherwise inserted with Neira-Tardos augmentation.
-
-        Returns ``"merged"``, ``"created"`` or ``"map_full"``.
-        """
-        rep = StepReport(step=self.step_count)
-        target = self._merge_candidate(fit, exclude=-1)
-        if target is not None:
-            P = self.ekf.P
-            total_var = meas_var + float(G_pose @ P[:3, :3] @ G_pose)
-            self._merge_into(target, fit, 1.0 / max(total_var, 1e-12), rep)
-            self._merge_existing(target, rep)
-            return "merged"
-        try:
-            self.ekf.add_landmark(fit.c0, np.asarray(G_pose, float), meas_var)
-        except MapFullError:
-            self.map_full_events += 1
-            return "map_full"
-        # a teammate's landmark was confirmed by its own sensors
-        self.landmarks.append(fit.axis, fit.xi_ref, fit.shape, fit.domain, self.step_count,
-                              confirmed=True)
-        return "created"
-
     def insert_line(self, a: np.ndarray, b: np.ndarray, c0_var: float = 1e-4) -> int:
         """Insert the straight boundary ``a``-``b`` (this robot's frame, metres) as a known
         landmark, uncorrelated with the pose (a prior map; benchmarks and tests).
