@@ -147,8 +147,9 @@ class SimulatedRobot:
 
     def echo_ranges(self, max_echoes: int = 3) -> np.ndarray:
         """One ping of every range sensor: up to ``max_echoes`` echo ranges each, nearest
-        first, ``nan`` padded; shape (n_s, max_echoes).  Its first column is what
-        :meth:`ranges` reads, from other noise draws (the sonar draws one per echo)."""
+        first, ``nan`` padded; shape (n_s, max_echoes).  The sonar's with ``max_echoes = 1``
+        is what :meth:`ranges` reads; it draws one noise value per echo, so with more echoes
+        the first column comes from other draws."""
         out = np.full((len(self.sensor_poses), max_echoes), np.nan)
         if self.range_sensor.model == "sonar":
             mounts = [self.sensor_origin(i) for i in range(len(self.sensor_poses))]
@@ -158,21 +159,15 @@ class SimulatedRobot:
         else:
             pings = [self.echoes(i, max_echoes) for i in range(len(self.sensor_poses))]
         for i, echoes in enumerate(pings):
-            out[i, :len(echoes)] = [e.range_m for e in echoes[:max_echoes]]
+            out[i, :len(echoes)] = [e.range_m for e in echoes]
         return out
 
     def ranges(self) -> np.ndarray:
         """One reading per range sensor (first echo), ``nan`` for no return; shape (n_s,)."""
-        out = np.full(len(self.sensor_poses), np.nan)
         model = self.range_sensor
         if model.model == "sonar":
-            mounts = [self.sensor_origin(i) for i in range(len(self.sensor_poses))]
-            pings = self._sonar().ping_all(np.array([o for o, _ in mounts]),
-                                           np.array([h for _, h in mounts]), self.sensor_rng, 1)
-            for i, echoes in enumerate(pings):
-                if echoes:
-                    out[i] = echoes[0].range_m
-            return out
+            return self.echo_ranges(1)[:, 0]
+        out = np.full(len(self.sensor_poses), np.nan)
         for i in range(len(self.sensor_poses)):
             origin, angle = self.sensor_origin(i)
             t = self.world.first_hit(origin, angle)

@@ -499,8 +499,7 @@ def config_changes(saved: Any, config: SlamConfig) -> list[tuple[str, Any, Any]]
     if not isinstance(saved, Mapping):
         return [("slam", saved, None)]
     now = config_to_plain(config)
-    defaults = {f.name: f.default for f in dataclasses.fields(SlamConfig)}
-    before = config_to_plain(SlamConfig(**{**defaults, **VALUE_BEFORE_PARAMETER}))
+    before = config_to_plain(SlamConfig(**VALUE_BEFORE_PARAMETER))  # what a lacking key meant
     changes = [(key, saved[key], None) for key in sorted(set(saved) - set(now))]
     for key in sorted(now):
         if (saved[key] if key in saved else before[key]) != now[key]:

@@ -15,8 +15,8 @@ reason -- a snapshot that is truncated, corrupt (SHA-256), of another format ver
 of another robot, or made under another filter configuration (fingerprint of every
 ``[slam]`` parameter; a snapshot of an earlier polyslam whose configuration differs only by
 the parameters added since, at the behaviour it had, is not "another": see
-:func:`slam_core.snapshot.config_changes`), and a state that does not fit the configuration.  Nothing is
-restored unless every check passed.  A refused file is never deleted: with
+:func:`slam_core.snapshot.config_changes`), and a state that does not fit the
+configuration.  Nothing is restored unless every check passed.  A refused file is never deleted: with
 ``on_bad_snapshot = "refuse"`` (default) the daemon stops with exit status 2 and leaves it
 in place; with ``"move-aside"`` it is renamed ``snapshot.bin.refused-<UTC time>`` and a new
 map is started.

@@ -88,6 +88,11 @@ def finite_or_none(values: Any) -> list[float | None]:
     return [float(v) if math.isfinite(v) else None for v in values]
 
 
+def _nan_for_none(values: Any) -> list[float]:
+    """The inverse of :func:`finite_or_none` (``null`` becomes ``nan``)."""
+    return [math.nan if v is None else float(v) for v in values]
+
+
 # ---------------------------------------------------------------------- writing
 class StepLogWriter:
     """Appends records to one step log.  Each record is one ``write(2)`` on an
@@ -311,11 +316,10 @@ def replay_log(path: str | Path,
                 fix = rec.get("fix", (0.0, 0.0))
                 dl, dr = dl + float(fix[0]), dr + float(fix[1])
                 counts = new
-                ranges = np.array([np.nan if v is None else float(v) for v in rec["us"]])
+                ranges = np.array(_nan_for_none(rec["us"]))
                 later = None
                 if "us2" in rec:
-                    later = np.array([[np.nan if v is None else float(v) for v in row]
-                                      for row in rec["us2"]])
+                    later = np.array([_nan_for_none(row) for row in rec["us2"]])
                     if later.shape != (len(ranges), 2):
                         raise fail(lineno, f"us2 holds {later.shape} echoes, expected "
                                            f"({len(ranges)}, 2)")
