@@ -129,7 +129,7 @@ _SLACK_M = 1e-9
 def first_echo(axis: int, xi_ref: float, coeffs: list[float], c0: float, lo: float,
                hi: float, o1: float, o2: float, phi: float, cos_half: float, half_rad: float,
                cos_spec: float, corner_ends: bool = True, samples: CurveSamples | None = None
-               ) -> tuple[float, float, float, float, float, int] | None:
+               ) -> tuple[float, float, float, float, float, int, float] | None:
     """Predicted first echo of the sensor at world ``(o1, o2)`` with axis heading ``phi``
     (rad) from the landmark ``v = c0 + sum b (u - xi_ref)^j`` on ``u in [lo, hi]`` of
     variate ``axis``.
@@ -145,7 +145,7 @@ def first_echo(axis: int, xi_ref: float, coeffs: list[float], c0: float, lo: flo
     else:
         ou, ov = o2, o1
         du, dv = math.sin(phi), math.cos(phi)
-    best: tuple[float, float, float, float, float, int] | None = None
+    best: tuple[float, float, float, float, float, int, float] | None = None
     if samples is None:
         samples = CurveSamples(coeffs, xi_ref, c0, lo, hi)
     us, vs = samples.us, samples.vs
@@ -197,7 +197,7 @@ def first_echo(axis: int, xi_ref: float, coeffs: list[float], c0: float, lo: flo
     if r > 1e-9 and eu * du + ev * dv >= r * cos_half:
         if kind == FOOT or corner_ends or abs(ev - der * eu) >= r * cos_spec * math.sqrt(
                 1.0 + der * der):
-            return _point_rows(axis, eu, ev, r, kind)
+            return _point_rows(axis, eu, ev, r, kind, u)
         # an end seen too obliquely: look at the other candidates
 
     # --- the nearest point is outside the beam: the ends inside it, the cone's edges
@@ -210,7 +210,7 @@ def first_echo(axis: int, xi_ref: float, coeffs: list[float], c0: float, lo: flo
         if not corner_ends and abs(ev - der * eu) < r * cos_spec * math.sqrt(1.0 + der * der):
             continue
         if best is None or r < best[0]:
-            best = _point_rows(axis, eu, ev, r, END)
+            best = _point_rows(axis, eu, ev, r, END, ue)
     for sign in (1.0, -1.0):
         psi = phi + sign * half_rad
         if axis == 0:
@@ -232,9 +232,9 @@ def first_echo(axis: int, xi_ref: float, coeffs: list[float], c0: float, lo: flo
         dt_dou, dt_dov = -slope / g, 1.0 / g
         dt_dphi = -t * (slope * deu - dev) / g
         if axis == 0:
-            best = (t, dt_dou, dt_dov, dt_dphi, -1.0 / g, EDGE)
+            best = (t, dt_dou, dt_dov, dt_dphi, -1.0 / g, EDGE, ou + t * eu_d)
         else:
-            best = (t, dt_dov, dt_dou, dt_dphi, -1.0 / g, EDGE)
+            best = (t, dt_dov, dt_dou, dt_dphi, -1.0 / g, EDGE, ou + t * eu_d)
     return best
 
 
@@ -346,10 +346,10 @@ def _crossing(coeffs: list[float], xi_ref: float, c0: float, ou: float, ov: floa
     return u
 
 
-def _point_rows(axis: int, eu: float, ev: float, r: float, kind: int
-                ) -> tuple[float, float, float, float, float, int]:
-    """r = |P - o| for a point P fixed on the curve (or stationary on it)."""
+def _point_rows(axis: int, eu: float, ev: float, r: float, kind: int, u: float
+                ) -> tuple[float, float, float, float, float, int, float]:
+    """r = |P - o| for a point P fixed on the curve (or stationary on it) at abscissa u."""
     dr_dou, dr_dov = -eu / r, -ev / r
     if axis == 0:
-        return r, dr_dou, dr_dov, 0.0, ev / r, kind
-    return r, dr_dov, dr_dou, 0.0, ev / r, kind
+        return r, dr_dou, dr_dov, 0.0, ev / r, kind, u
+    return r, dr_dov, dr_dou, 0.0, ev / r, kind, u

@@ -99,6 +99,14 @@ class SlamConfig:
     """choice (issue 14): False = the slope term above on the diagonal of R only; True = as
     the rank-one covariance of the rows on one landmark, R_ij += s^2 var(b_1) J_i J_j with
     J_i = w_i / g_i (one slope error tilts every row on that landmark the same way)."""
+    slope_states: bool = False
+    """choice (issue 14): False = the paper's state, one c0 per landmark, its shape fixed at
+    the fit; True = each landmark's slope b_1 at xi_ref is a state too, made from the pose
+    it was extracted at (correlated with its heading: a heading error rotates the curve) and
+    updated by every range on it (dh/db_1 = dh/dc0 (u - xi_ref)).  A fixed slope inherits
+    the heading error of the pose it was fitted from and then tells the filter that heading
+    as if it were known.  Beam-aware and paper association only (not with a statistical
+    association, whose iterated and aligned updates use the c0-only rows)."""
     shape_correlation_length_m: float = 0.0
     """choice (issue 14): 0 = every range row's shape_noise_std_m is independent (the
     paper's diagonal R); > 0: rows of one step on the same landmark share it, correlated by
@@ -318,11 +326,14 @@ def validate(cfg: SlamConfig, source: str = "") -> None:
     for name in ("remove_contradicted", "verify_received", "exchange_confirmed_only",
                  "corner_ends", "odometry_calibration", "calibration_consider",
                  "reject_behind_confirmed", "slope_uncertainty_correlated",
-                 "merge_keeps_axis", "merge_requires_compatibility"):
+                 "merge_keeps_axis", "merge_requires_compatibility", "slope_states"):
         _check(isinstance(getattr(cfg, name), bool), name,
                f"expected true or false, got {getattr(cfg, name)!r}", source)
     _check(not cfg.calibration_consider or cfg.odometry_calibration, "calibration_consider",
            "needs odometry_calibration = true (the states it considers)", source)
+    _check(not cfg.slope_states or cfg.association == "euclidean", "slope_states",
+           "needs association = \"euclidean\" (the statistical association's rows have no "
+           "slope term)", source)
     _check(1 <= cfg.degree <= 5, "degree", f"must be 1..5, got {cfg.degree}", source)
     _check(cfg.eps_cluster > cfg.degree, "eps_cluster", "must exceed the polynomial degree",
            source)

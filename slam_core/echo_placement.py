@@ -105,7 +105,7 @@ def echo_direction(fit: PolyFit, origin: np.ndarray, phi: float, sensor: BeamSen
                       math.cos(spec))
     if echo is None:
         return None
-    r, dr_do1, dr_do2, _, _, kind = echo
+    r, dr_do1, dr_do2, _, _, kind, _ = echo
     if kind == END:
         foot = _foot_within(fit, origin, phi, half, r)
         if foot is not None:

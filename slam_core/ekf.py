@@ -1,5 +1,9 @@
 """EKF over the augmented state ``X = [x1, x2, theta, c0_1 ... c0_n, (a, b, s)]``, fixed storage.
 
+With ``slope_states`` every landmark has two states, its ``c0`` and its slope ``b_1`` at
+``xi_ref``: ``X = [x1, x2, theta, c0_1, b1_1, ..., c0_n, b1_n, (a, b, s)]`` (slot q's c0 is
+``X[3 + 2 q]``, its slope ``X[4 + 2 q]``; :meth:`PolyEKF.index`).
+
 The optional trailing ``(a, b, s)`` is the odometry calibration (off by default, as in the
 paper): ``a`` the relative difference of the wheel diameters (right minus left), ``b`` the
 relative error of the wheelbase, ``s`` the relative error of both wheels' diameter.  They
@@ -8,9 +12,10 @@ cause grow with the distance and the turn driven, which no per-step noise can de
 in the state, every landmark seen again estimates them (see :meth:`PolyEKF.predict`).
 
 Storage is preallocated for ``L_max`` landmarks.  The active covariance ``P`` (N x N,
-N = 3 + n) is kept *contiguous* in the first N*N entries of one flat buffer, so every step
-works on a plain C-contiguous view and BLAS can update it in place; only inserting or
-removing a landmark (rare) re-lays the block out, an O(N^2) copy.
+N = 3 + n, or 3 + 2 n with slope states) is kept *contiguous* in the first N*N entries of
+one flat buffer, so every step works on a plain C-contiguous view and BLAS can update it
+in place; only inserting or removing a landmark (rare) re-lays the block out, an O(N^2)
+copy.
 
 Cost per step: predict is O(n) (only the pose block and the pose-map cross-covariance
 change); an update with k associated ranges is O(k N^2) flops in a handful of numpy/BLAS
@@ -35,15 +40,17 @@ class PolyEKF:
     def __init__(self, max_landmarks: int, initial_pose: np.ndarray,
                  initial_cov: np.ndarray,
                  calibration_std: tuple[float, float, float] | None = None,
-                 calibration_consider: bool = False) -> None:
+                 calibration_consider: bool = False, slope_states: bool = False) -> None:
         self.max_landmarks = int(max_landmarks)
+        #: states per landmark: 1 (c0, the paper) or 2 (c0 and the slope b_1)
+        self.per_landmark = 2 if slope_states else 1
         #: 3 with the odometry calibration (a, b, s) at the end of the state, else 0
         self.n_calibration = 0 if calibration_std is None else 3
         if calibration_consider and calibration_std is None:
             raise ValueError("calibration_consider needs the calibration states")
         #: Schmidt-Kalman: the calibration is *considered*, never estimated (see update)
         self.calibration_consider = bool(calibration_consider)
-        size = 3 + self.max_landmarks + self.n_calibration
+        size = 3 + self.per_landmark * self.max_landmarks + self.n_calibration
         self._x_buf = np.zeros(size)
         self._P_buf = np.zeros(size * size)
         self._PP_buf = np.zeros(size * size)  # scratch for the rank-k covariance update
@@ -61,7 +68,12 @@ class PolyEKF:
     # ------------------------------------------------------------------ views
     @property
     def dim(self) -> int:
-        return 3 + self.n_landmarks + self.n_calibration
+        return 3 + self.per_landmark * self.n_landmarks + self.n_calibration
+
+    def index(self, slots: int | np.ndarray) -> int | np.ndarray:
+        """State index of the c0 of landmark ``slots`` (its slope, with slope states, is the
+        next one)."""
+        return 3 + self.per_landmark * slots
 
     @property
     def x(self) -> np.ndarray:
@@ -70,14 +82,21 @@ class PolyEKF:
 
     @property
     def c0(self) -> np.ndarray:
-        """View (n,) of the landmarks' c0 (slot q is ``x[3 + q]``)."""
-        return self._x_buf[3: 3 + self.n_landmarks]
+        """View (n,) of the landmarks' c0 (slot q is ``x[index(q)]``)."""
+        return self._x_buf[3: 3 + self.per_landmark * self.n_landmarks: self.per_landmark]
+
+    @property
+    def slope(self) -> np.ndarray:
+        """View (n,) of the landmarks' slopes b_1 (empty without slope states)."""
+        if self.per_landmark == 1:
+            return self._x_buf[3:3]
+        return self._x_buf[4: 3 + 2 * self.n_landmarks: 2]
 
     @property
     def calibration(self) -> np.ndarray:
         """View (3,) of ``(a, b, s)``: wheel diameter difference, wheelbase error and wheel
         scale error (relative); empty without calibration."""
-        i = 3 + self.n_landmarks
+        i = 3 + self.per_landmark * self.n_landmarks
         return self._x_buf[i: i + self.n_calibration]
 
     @property
@@ -180,7 +199,7 @@ class PolyEKF:
             P[pose, :] = R,   P[pose, pose] = R[:, pose] F^T + R[:, cal] F_cal^T + Q
         """
         x = self._x_buf
-        i_cal = 3 + self.n_landmarks
+        i_cal = 3 + self.per_landmark * self.n_landmarks
         a, b, s_ = x[i_cal: i_cal + 3].tolist()
         base = wheelbase_m * (1.0 + b)
         total, diff = dl + dr, dr - dl
@@ -221,7 +240,7 @@ class PolyEKF:
     # ------------------------------------------------------------------ update
     def update(self, innovations: np.ndarray, H_pose: np.ndarray, H_c0: np.ndarray,
                slots: np.ndarray, R: np.ndarray | float,
-               gate_chi2: float = math.inf) -> np.ndarray:
+               gate_chi2: float = math.inf, H_slope: np.ndarray | None = None) -> np.ndarray:
         """Batched EKF update with k sparse rows.
 
         Row i of H has ``H_pose[i]`` (3,) on the pose and ``H_c0[i]`` on ``c0`` of landmark
@@ -245,6 +264,8 @@ class PolyEKF:
         slots : (k,) landmark slot of each row.
         R : scalar or (k,) measurement noise variances, or (k, k) their covariance.
         gate_chi2 : rows with y_i^2 / S_ii above it are dropped before the update.
+        H_slope : (k,) with slope states: row i's entry on the slope of landmark
+            ``slots[i]`` (None: zero, the row does not depend on it).
 
         Returns
         -------
@@ -256,11 +277,17 @@ class PolyEKF:
             return np.zeros(0, bool)
         n = self.dim
         P = self._P_buf[: n * n].reshape(n, n)
-        cols = np.add(slots, 3)
+        cols = np.add(slots, 3) if self.per_landmark == 1 else 3 + 2 * slots
         HP = H_pose @ P[:3]
         HP += H_c0[:, None] * P[cols]
-        S = HP[:, :3] @ H_pose.T
-        S += HP[:, cols] * H_c0
+        if H_slope is not None and self.per_landmark == 2:
+            HP += H_slope[:, None] * P[cols + 1]
+            S = HP[:, :3] @ H_pose.T
+            S += HP[:, cols] * H_c0
+            S += HP[:, cols + 1] * H_slope
+        else:
+            S = HP[:, :3] @ H_pose.T
+            S += HP[:, cols] * H_c0
         if isinstance(R, np.ndarray) and R.ndim == 2:  # correlated rows (shared shape errors)
             S += R
         else:
@@ -304,7 +331,7 @@ class PolyEKF:
         """
         x_before = self.x.copy()
         for i in range(len(innovations)):
-            q = 3 + int(slots[i])
+            q = int(self.index(int(slots[i])))
             moved = self.x[:3] - x_before[:3]
             # the heading is wrapped after each update: the shift uses the turn, not a 2 pi jump
             moved[2] = wrap_angle(moved[2])
@@ -327,46 +354,79 @@ class PolyEKF:
         self._P_buf[: new_dim * new_dim].reshape(new_dim, new_dim)[:n, :n] = old[:n, :n]
 
     def _move_calibration(self, shift: int) -> None:
-        """Before a landmark count change of ``shift`` (+1 or -1): the calibration rows and
+        """Before a state size change of ``shift`` (+-1, +-2 with slope states): the calibration rows and
         columns (last in the state) move by ``shift`` places, its x entries too."""
         n, m, k = self.dim, self.dim + shift, self.n_calibration
         old = self.P.copy()
         x_cal = self._x_buf[n - k: n].copy()
         self._P_buf[: m * m] = 0.0
         new = self._P_buf[: m * m].reshape(m, m)
-        keep = n - k if shift > 0 else n - k - 1  # the rows before the calibration kept
+        keep = n - k if shift > 0 else n - k + shift  # the rows before the calibration kept
         new[:keep, :keep] = old[:keep, :keep]
         new[m - k:, m - k:] = old[n - k:, n - k:]
         new[m - k:, :keep] = old[n - k:, :keep]
         new[:keep, m - k:] = old[:keep, n - k:]
         self._x_buf[m - k: m] = x_cal
 
-    def add_landmark(self, c0: float, G_pose: np.ndarray, meas_var: float) -> int:
+    def add_landmark(self, c0: float, G_pose: np.ndarray, meas_var: float,
+                     slope: float = 0.0, G_slope: np.ndarray | None = None,
+                     slope_var: float = 0.0) -> int:
         """Augment the state with a new c0 (Neira-Tardos), return its slot.
 
         The new landmark is modelled as c0 = g(pose, y): ``G_pose`` (3,) = dg/dpose at the
         current estimate, ``meas_var`` = G_y V G_y^T.
 
             P_new,: = G_x P_x,:             P_new,new = G_x P_xx G_x^T + G_y V G_y^T
+
+        With slope states its slope b_1 = ``slope`` is added the same way (``G_slope`` (3,)
+        = db_1/dpose, None: zero; ``slope_var`` its measurement part; choice: the fit's c0
+        and slope errors are taken as uncorrelated).  Without, the slope arguments are
+        ignored.
         """
         if self.n_landmarks >= self.max_landmarks:
             raise MapFullError(
                 f"landmark store full: {self.max_landmarks} landmarks (raise max_landmarks)")
-        n = self.dim
+        n, per = self.dim, self.per_landmark
         if self.n_calibration:
-            self._move_calibration(+1)
+            self._move_calibration(+per)
         else:
-            self._relayout(n + 1)
-        q = 3 + self.n_landmarks  # the new landmark's row
+            self._relayout(n + per)
+        q = 3 + per * self.n_landmarks  # the new landmark's first row
         self.n_landmarks += 1
         P = self.P
-        others = np.r_[0:q, q + 1: n + 1] if self.n_calibration else slice(0, n)
-        cross = G_pose @ P[:3, others]
-        P[q, others] = cross
-        P[others, q] = cross
-        P[q, q] = float(G_pose @ P[:3, :3] @ G_pose) + meas_var
-        self._x_buf[q] = c0
+        others = np.r_[0:q, q + per: n + per] if self.n_calibration else slice(0, n)
+        if per == 1:
+            cross = G_pose @ P[:3, others]
+            P[q, others] = cross
+            P[others, q] = cross
+            P[q, q] = float(G_pose @ P[:3, :3] @ G_pose) + meas_var
+            self._x_buf[q] = c0
+            return self.n_landmarks - 1
+        G = np.vstack([G_pose, np.zeros(3) if G_slope is None else G_slope])
+        new = slice(q, q + 2)
+        cross = G @ P[:3, others]
+        P[new, others] = cross
+        P[others, new] = cross.T
+        block = G @ P[:3, :3] @ G.T
+        block[0, 0] += meas_var
+        block[1, 1] += slope_var
+        P[new, new] = block
+        self._x_buf[new] = (c0, slope)
         return self.n_landmarks - 1
+
+    def reset_slope(self, slot: int, slope: float, G_slope: np.ndarray, slope_var: float
+                    ) -> None:
+        """Slope states only: landmark ``slot``'s slope re-initialised as a new one's (its
+        correlations with everything but the pose dropped), for a shape whose slope no
+        longer means what its row of P describes (a changed variate axis)."""
+        i = int(self.index(slot)) + 1
+        P = self.P
+        G = np.asarray(G_slope, float)
+        cross = G @ P[:3]
+        P[i, :] = cross
+        P[:, i] = cross
+        P[i, i] = float(G @ P[:3, :3] @ G) + slope_var
+        self._x_buf[i] = slope
 
     def remove_landmark(self, slot: int) -> int:
         """Remove landmark ``slot``; the last landmark moves into the hole.
@@ -377,16 +437,16 @@ class PolyEKF:
         last = self.n_landmarks - 1
         if not 0 <= slot <= last:
             raise IndexError(f"no landmark slot {slot}")
-        P = self.P
-        i, j = 3 + slot, 3 + last
+        P, per = self.P, self.per_landmark
+        i, j = 3 + per * slot, 3 + per * last
         if slot != last:
-            self._x_buf[i] = self._x_buf[j]
-            P[i, :] = P[j, :]
-            P[:, i] = P[:, j]
-            P[i, i] = P[j, j]
+            self._x_buf[i: i + per] = self._x_buf[j: j + per]
+            P[i: i + per, :] = P[j: j + per, :]
+            P[:, i: i + per] = P[:, j: j + per]
+            P[i: i + per, i: i + per] = P[j: j + per, j: j + per]
         if self.n_calibration:
-            self._move_calibration(-1)
+            self._move_calibration(-per)
         else:
-            self._relayout(self.dim - 1)
+            self._relayout(self.dim - per)
         self.n_landmarks -= 1
         return last

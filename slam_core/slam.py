@@ -105,7 +105,7 @@ class PolySlam:
         calibration = ((cfg.wheel_ratio_prior_std, cfg.wheelbase_prior_std,
                         cfg.wheel_scale_prior_std) if cfg.odometry_calibration else None)
         self.ekf = PolyEKF(cfg.max_landmarks, np.zeros(3), P0, calibration,
-                           cfg.calibration_consider)
+                           cfg.calibration_consider, slope_states=cfg.slope_states)
         self.landmarks = LandmarkStore(cfg.max_landmarks, cfg.degree, cfg.eps_bad)
         self.clusters = ClusterSet(cfg.max_clusters, cfg.eps_cluster + 1, cfg.cluster_radius_m)
         self.p0_norm = position_norm(np.diag(np.square(cfg.threshold_p0_std)))
@@ -196,20 +196,23 @@ class PolySlam:
             extend = good[:0]
         if len(good) == k:  # the usual case: no copies
             slots = best
-            y, H_pose, H_c0, ok = self._range_rows(best, sensors, origins, phis, z)
+            y, H_pose, H_c0, H_slope, ok = self._range_rows(best, sensors, origins, phis, z)
         elif len(good):
             slots = best[good]
-            y, H_pose, H_c0, ok = self._range_rows(slots, sensors[good], origins[good],
-                                                   phis[good], z[good])
+            y, H_pose, H_c0, H_slope, ok = self._range_rows(slots, sensors[good],
+                                                            origins[good], phis[good],
+                                                            z[good])
         if len(good):
             if np.count_nonzero(ok) < len(ok):
                 extend = good[~ok]
                 y, H_pose, H_c0, slots = y[ok], H_pose[ok], H_c0[ok], slots[ok]
+                H_slope = None if H_slope is None else H_slope[ok]
             if len(y):
                 R = (self._row_noise(slots, origins[good][ok], phis[good][ok],
                                      z[good][ok] - y, H_c0)
                      if self._rows_correlated else self._R)
-                accepted = ekf.update(y, H_pose, H_c0, slots, R, gate_chi2=cfg.gate_chi2)
+                accepted = ekf.update(y, H_pose, H_c0, slots, R, gate_chi2=cfg.gate_chi2,
+                                      H_slope=H_slope)
                 rep.updates = int(np.count_nonzero(accepted))
                 rep.gated = len(y) - rep.updates
                 rep.nis, rep.nis_dof = ekf.last_nis, ekf.last_dof
@@ -226,6 +229,7 @@ class PolySlam:
                                         doubted=doubted)
         if self.step_count % SYMMETRIZE_EVERY == 0:
             ekf.symmetrize()
+        self.sync_slopes()
         t2 = time.perf_counter()
         rep.update_s = t2 - t1
 
@@ -415,8 +419,9 @@ class PolySlam:
         beam, slot = beam[inside], slot[inside]
         consumed = [False] * k
         if len(beam):
-            y, H_pose, H_c0, ok = self._range_rows(slot, sensors[beam], origins[beam],
-                                                   phis[beam], z[beam])
+            y, H_pose, H_c0, H_slope, ok = self._range_rows(slot, sensors[beam],
+                                                            origins[beam], phis[beam],
+                                                            z[beam])
             # per reading, the landmark of the nearest predicted echo (largest y = z - h)
             # (in plain Python: a handful of rows, where numpy scalars cost more than this)
             y_l, beam_l = y.tolist(), beam.tolist()
@@ -457,7 +462,8 @@ class PolySlam:
                 b = beam[r]
                 R = self._row_noise(slot[r], origins[b], phis[b], z_row[b] - y[r], H_c0[r])
                 accepted = ekf.update(y[r], H_pose[r], H_c0[r], slot[r], R,
-                                      gate_chi2=cfg.beam_gate_chi2)
+                                      gate_chi2=cfg.beam_gate_chi2,
+                                      H_slope=None if H_slope is None else H_slope[r])
                 rep.updates = int(np.count_nonzero(accepted))
                 rep.gated = len(r) - rep.updates
                 rep.nis, rep.nis_dof = ekf.last_nis, ekf.last_dof
@@ -581,8 +587,8 @@ class PolySlam:
         if not len(beam):
             empty = np.zeros(0)
             return Rows(empty, np.zeros((0, 3)), empty, slot, empty), beam
-        y, H_pose, H_c0, ok = self._range_rows(slot, sensors[beam], origins[beam],
-                                               phis[beam], z[beam])
+        y, H_pose, H_c0, _, ok = self._range_rows(slot, sensors[beam], origins[beam],
+                                                  phis[beam], z[beam])
         beam, slot, y, H_pose, H_c0 = beam[ok], slot[ok], y[ok], H_pose[ok], H_c0[ok]
         R = self._row_noise(slot, origins[beam], phis[beam], z[beam] - y, H_c0)
         R = np.full(len(y), R) if np.isscalar(R) else R
@@ -653,21 +659,24 @@ class PolySlam:
         """h(X) for sensor ``sensor`` against landmark ``slot``: (t, H_pose (3,), H_c0)."""
         sensors = np.array([sensor])
         origins, phis = self._rays(sensors)
-        t, H_pose, H_c0, ok = self._range_rows(np.array([slot]), sensors, origins, phis,
+        t, H_pose, H_c0, _, ok = self._range_rows(np.array([slot]), sensors, origins, phis,
                                                np.array([t_guess], float), innovation=False)
         return (float(t[0]), H_pose[0], float(H_c0[0])) if ok[0] else None
 
     def _range_rows(self, slots: np.ndarray, sensors: np.ndarray, origins: np.ndarray,
                     phis: np.ndarray, z: np.ndarray, innovation: bool = True
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None,
+                               np.ndarray]:
         """Innovations (or predictions) and the four non-zeros of H for the k ranges of a
         step: row i is sensor ``sensors[i]`` (ray ``origins[i]``, heading ``phis[i]``)
         measuring ``z[i]`` against landmark ``slots[i]``.
 
         With g = p'(xi) d_u - d_v:  dt/dc0 = -1/g, dt/do_u = -p'/g, dt/do_v = 1/g,
         dt/dphi = -t (p' d_u' - d_v') / g, chained through o(theta) and phi = theta + beta.
-        Returns ``(y (k,), H_pose (k, 3), H_c0 (k,), ok (k,) bool)``; ``ok`` is False where
-        the ray misses the landmark's domain or grazes it (that row's values are zero).
+        Returns ``(y (k,), H_pose (k, 3), H_c0 (k,), H_slope, ok (k,) bool)``; ``ok`` is False
+        where the ray misses the landmark's domain or grazes it (that row's values are zero).
+        ``H_slope`` (k,) = dh/db_1 = H_c0 (u - xi_ref) at the echo's abscissa u with slope
+        states (``config.slope_states``), else None.
         A sensor with a beam half-angle > 0 gets the first echo of the beam-aware model
         (slam_core/beam_model.py) instead; ``ok`` is then False where the landmark sends
         nothing back into the beam.
@@ -681,8 +690,9 @@ class PolySlam:
         th = float(self.ekf.pose[2])
         sin_th, cos_th = math.sin(th), math.cos(th)
         y, H_pose, H_c0, ok = [0.0] * k, [(0.0, 0.0, 0.0)] * k, [0.0] * k, [False] * k
+        u_hit = [0.0] * k
         rows = zip(lm.axis[slots].tolist(), lm.xi_ref[slots].tolist(),
-                   lm.shape[slots].tolist(), self.ekf.x[3 + slots].tolist(),
+                   lm.shape[slots].tolist(), self.ekf.c0[slots].tolist(),
                    lm.domain[slots].tolist(), origins.tolist(), phis.tolist(), z.tolist(),
                    self._sensor_xy[sensors].tolist(), sensors.tolist(), strict=True)
         half, cos_half, cos_spec = self._half, self._cos_half, self._cos_spec
@@ -704,7 +714,7 @@ class PolySlam:
                                   corner_ends, samples)
                 if echo is None:
                     continue
-                t, dt_d1, dt_d2, dt_dphi, H_c0[i], _ = echo
+                t, dt_d1, dt_d2, dt_dphi, H_c0[i], _, u_hit[i] = echo
                 do1_dth = -sx * sin_th - sy * cos_th
                 do2_dth = sx * cos_th - sy * sin_th
                 H_pose[i] = (dt_d1, dt_d2, dt_d1 * do1_dth + dt_d2 * do2_dth + dt_dphi)
@@ -732,8 +742,12 @@ class PolySlam:
             H_pose[i] = (dt_d1, dt_d2, dt_d1 * do1_dth + dt_d2 * do2_dth + dt_dphi)
             y[i] = zi - t if innovation else t
             H_c0[i] = -1.0 / g
+            u_hit[i] = (o1 if axis == 0 else o2) + t * du
             ok[i] = True
-        return np.array(y), np.array(H_pose), np.array(H_c0), np.array(ok)
+        H_c0_arr = np.array(H_c0)
+        H_slope = (H_c0_arr * (np.array(u_hit) - lm.xi_ref[slots])
+                   if self.ekf.per_landmark == 2 else None)
+        return np.array(y), np.array(H_pose), H_c0_arr, H_slope, np.array(ok)
 
     # ------------------------------------------------------------------ extraction
     def _doubted_received(self) -> np.ndarray | None:
@@ -805,8 +819,8 @@ class PolySlam:
         cfg, lm, ekf = self.config, self.landmarks, self.ekf
         bad = lm.qbad[slot, : lm.qbad_count[slot]].copy()
         lm.qbad_count[slot] = 0
-        ref = lm.curve_points(slot, ekf.x[3 + slot], cfg.eps_bad)
-        w_ref = 1.0 / max(ekf.P[3 + slot, 3 + slot], 1e-12)
+        ref = lm.curve_points(slot, ekf.x[self.ekf.index(slot)], cfg.eps_bad)
+        w_ref = 1.0 / max(ekf.P[self.ekf.index(slot), self.ekf.index(slot)], 1e-12)
         pts = np.vstack([bad[:, :2], ref])
         w = np.concatenate([bad[:, 2], np.full(len(ref), w_ref)])
         fit = fit_polynomial(pts, w, cfg.degree, axis=int(lm.axis[slot]),
@@ -823,13 +837,32 @@ class PolySlam:
     def _set_shape(self, slot: int, fit: PolyFit) -> None:
         """New shape for an existing slot.  Choice: its covariance row is kept and the
         fit's own c0 variance is added to its diagonal (the re-fitted curve is no better
-        known than before, and it moved by an amount the filter did not estimate)."""
-        lm = self.landmarks
+        known than before, and it moved by an amount the filter did not estimate).  With
+        slope states the slope is treated the same way, unless the variate axis changed:
+        then the old slope's row describes another quantity, and it starts as a new one's."""
+        lm, ekf = self.landmarks, self.ekf
+        axis_changed = int(lm.axis[slot]) != fit.axis
         lm.set(slot, fit.axis, fit.xi_ref, fit.shape, fit.domain)
         lm.slope_var[slot] = self._slope_variance(fit)
         lm.revision[slot] += 1
-        self.ekf.x[3 + slot] = fit.c0
-        self.ekf.P[3 + slot, 3 + slot] += fit.c0_var
+        q = ekf.index(slot)
+        ekf.x[q] = fit.c0
+        ekf.P[q, q] += fit.c0_var
+        if ekf.per_landmark == 2:
+            b1 = float(fit.shape[-1])
+            if axis_changed:
+                ekf.reset_slope(slot, b1, self._slope_pose_jacobian(fit.axis, b1),
+                                fit.slope_var)
+            else:
+                ekf.x[q + 1] = b1
+                ekf.P[q + 1, q + 1] += fit.slope_var
+
+    def sync_slopes(self) -> None:
+        """With slope states: the landmarks' shapes take the slopes the filter estimated
+        (everything that reads a shape reads the store)."""
+        if self.ekf.per_landmark == 2:
+            n = self.landmarks.count
+            self.landmarks.shape[:n, -1] = self.ekf.slope
 
     def _insert(self, fit: PolyFit, rep: StepReport) -> None:
         """Merge a freshly extracted polynomial into the map, or augment the state."""
@@ -854,9 +887,12 @@ class PolySlam:
             return
         try:
             G = self._c0_pose_jacobian(fit)
+            b1 = float(fit.shape[-1])
             # choice: the points come from several poses whose errors are not in the
             # state; their c0 is no better known than one range reading
-            slot = self.ekf.add_landmark(fit.c0, G, max(fit.c0_var, self._R))
+            slot = self.ekf.add_landmark(fit.c0, G, max(fit.c0_var, self._R), b1,
+                                         self._slope_pose_jacobian(fit.axis, b1),
+                                         fit.slope_var)
         except MapFullError:
             rep.map_full += 1
             self.map_full_events += 1
@@ -901,7 +937,7 @@ class PolySlam:
         u = 0.5 * (lo + hi) if hi > lo else min(max(0.5 * sum(fit.domain), lm.domain[slot, 0]),
                                                   lm.domain[slot, 1])
         v_fit = float(polyval(fit.shape, fit.c0, u - fit.xi_ref))
-        v_lm = float(polyval(lm.shape[slot], ekf.x[3 + slot], u - lm.xi_ref[slot]))
+        v_lm = float(polyval(lm.shape[slot], ekf.x[self.ekf.index(slot)], u - lm.xi_ref[slot]))
         G = self._value_pose_jacobian(a, u, v_fit, float(polyder(fit.shape, u - fit.xi_ref)))
         return v_fit - v_lm, G, max(fit.c0_var, self._R), u
 
@@ -945,7 +981,7 @@ class PolySlam:
                 float(polyder(lm.shape[slot], u - lm.xi_ref[slot])))
             if abs(turn) > max_angle:
                 continue
-            q = 3 + slot
+            q = self.ekf.index(slot)
             S = float(G @ P[:3, :3] @ G) - 2.0 * float(G @ P[:3, q]) + float(P[q, q]) + R
             d2 = y * y / S
             if d2 < best_d2:
@@ -971,6 +1007,7 @@ class PolySlam:
                               gate_chi2=gate_chi2)
         if not accepted[0]:
             return None
+        self.sync_slopes()
         rep.updates += 1
         moved = ekf.pose - before
         return replace(fit, c0=fit.c0 + float(G @ moved))
@@ -984,6 +1021,13 @@ class PolySlam:
         ref[axis], ref[1 - axis] = u, v
         e = np.array([[1.0, 0.0], [0.0, 1.0], [-(ref[1] - x2), ref[0] - x1]])
         return e[:, 1 - axis] - slope * e[:, axis]
+
+    @staticmethod
+    def _slope_pose_jacobian(axis: int, slope: float) -> np.ndarray:
+        """d b_1 / d pose of a curve seen from the current pose (rigidly attached to it): a
+        heading error rotates it, its direction angle by the same amount, so
+        b_1 = tan(angle) (variate x2) or cot(angle) (variate x1) changes by +-(1 + b_1^2)."""
+        return np.array([0.0, 0.0, (1.0 + slope * slope) * (1.0 if axis == 0 else -1.0)])
 
     def _c0_pose_jacobian(self, fit: PolyFit) -> np.ndarray:
         """G_x = dc0/dpose, treating the landmark's points as rigidly attached to the
@@ -1020,7 +1064,7 @@ class PolySlam:
         a = int(lm.axis[slot])
         u, v = points[:, a], points[:, 1 - a]
         w = u - lm.xi_ref[slot]
-        res = polyval(lm.shape[slot], self.ekf.x[3 + slot], w) - v
+        res = polyval(lm.shape[slot], self.ekf.x[self.ekf.index(slot)], w) - v
         return np.abs(res) / np.sqrt(1.0 + polyder(lm.shape[slot], w) ** 2)
 
     def _merge_candidate(self, fit: PolyFit, exclude: int) -> int | None:
@@ -1050,7 +1094,7 @@ class PolySlam:
             if self.config.merge_gate_chi2 > 0:
                 # statistical test: gamma against the spread two estimates of one boundary
                 # would show (both c0s, the pose, the cubics' approximation error)
-                var = (fit.c0_var + float(self.ekf.P[3 + slot, 3 + slot]) + pose_var
+                var = (fit.c0_var + float(self.ekf.P[self.ekf.index(slot), self.ekf.index(slot)]) + pose_var
                        + 2.0 * self.config.shape_noise_std_m ** 2)
                 if gamma * gamma > self.config.merge_gate_chi2 * var:
                     continue
@@ -1078,7 +1122,7 @@ class PolySlam:
             slot = int(slot)
             if slot == exclude:
                 continue
-            c0 = self.ekf.x[3 + slot]
+            c0 = self.ekf.x[self.ekf.index(slot)]
             ends_b = lm.curve_points(slot, c0, 2)
             gap = np.min(np.hypot(*(ends_a[:, None, :] - ends_b[None, :, :]).transpose(2, 0, 1)))
             if gap > cfg.merge_gap_m:
@@ -1099,7 +1143,7 @@ class PolySlam:
     def _overlap_error_of_slot_on(self, slot: int, fit: PolyFit) -> float | None:
         """gamma with the roles swapped: points of landmark ``slot`` against ``fit``."""
         lm = self.landmarks
-        pts = lm.curve_points(slot, self.ekf.x[3 + slot], 41)
+        pts = lm.curve_points(slot, self.ekf.x[self.ekf.index(slot)], 41)
         u = pts[:, fit.axis]
         inside = (u >= fit.domain[0]) & (u <= fit.domain[1])
         if np.count_nonzero(inside) < 2:
@@ -1107,7 +1151,7 @@ class PolySlam:
         ua = pts[inside, lm.axis[slot]]
         if ua.max() - ua.min() < self.config.merge_min_overlap_m:
             return None
-        probe = lm.curve_points(slot, self.ekf.x[3 + slot], 41)[inside]
+        probe = lm.curve_points(slot, self.ekf.x[self.ekf.index(slot)], 41)[inside]
         idx = np.linspace(0, len(probe) - 1, self.config.degree + 1).round().astype(int)
         probe = probe[idx]
         w = probe[:, fit.axis] - fit.xi_ref
@@ -1120,8 +1164,8 @@ class PolySlam:
         each curve (paper, Section 3.3)."""
         cfg, lm, ekf = self.config, self.landmarks, self.ekf
         a = sample_curve(fit.axis, fit.xi_ref, fit.shape, fit.c0, fit.domain, cfg.eps_bad)
-        b = lm.curve_points(slot, ekf.x[3 + slot], cfg.eps_bad)
-        w_b = 1.0 / max(ekf.P[3 + slot, 3 + slot], 1e-12)
+        b = lm.curve_points(slot, ekf.x[self.ekf.index(slot)], cfg.eps_bad)
+        w_b = 1.0 / max(ekf.P[self.ekf.index(slot), self.ekf.index(slot)], 1e-12)
         pts = np.vstack([a, b])
         w = np.concatenate([np.full(len(a), weight), np.full(len(b), w_b)])
         # c0's row of P describes the landmark on its own variate axis
@@ -1144,10 +1188,10 @@ class PolySlam:
         lo = max(lm.domain[keep, 0], lm.domain[drop, 0])
         hi = min(lm.domain[keep, 1], lm.domain[drop, 1])
         u = 0.5 * (lo + hi)
-        v_keep = float(polyval(lm.shape[keep], ekf.x[3 + keep], u - lm.xi_ref[keep]))
-        v_drop = float(polyval(lm.shape[drop], ekf.x[3 + drop], u - lm.xi_ref[drop]))
+        v_keep = float(polyval(lm.shape[keep], ekf.x[self.ekf.index(keep)], u - lm.xi_ref[keep]))
+        v_drop = float(polyval(lm.shape[drop], ekf.x[self.ekf.index(drop)], u - lm.xi_ref[drop]))
         P = ekf.P
-        k, d = 3 + keep, 3 + drop
+        k, d = self.ekf.index(keep), self.ekf.index(drop)
         PHt = P[:, d] - P[:, k]
         S = float(PHt[d] - PHt[k]) + 2.0 * cfg.shape_noise_std_m ** 2
         innovation = v_keep - v_drop
@@ -1162,6 +1206,7 @@ class PolySlam:
         ekf.x[:] += gain * innovation
         ekf.x[2] = math.remainder(float(ekf.x[2]), 2.0 * math.pi)
         P -= correction
+        self.sync_slopes()
         rep.updates += 1
         return True
 
@@ -1174,14 +1219,14 @@ class PolySlam:
             if other is None:
                 return
             # keep the better-known landmark's slot, drop the other
-            keep, drop = (slot, other) if ekf.P[3 + slot, 3 + slot] <= ekf.P[
-                3 + other, 3 + other] else (other, slot)
+            keep, drop = (slot, other) if ekf.P[self.ekf.index(slot), self.ekf.index(slot)] <= ekf.P[
+                self.ekf.index(other), self.ekf.index(other)] else (other, slot)
             if self.config.coincidence_gate_chi2 > 0:
                 self._coincidence_update(keep, drop, rep)
             lm.confirmed[keep] |= lm.confirmed[drop]
             lm.support[keep] += lm.support[drop]
             self._merge_into(keep, self.landmark_fit(drop),
-                             1.0 / max(ekf.P[3 + drop, 3 + drop], 1e-12), rep)
+                             1.0 / max(ekf.P[self.ekf.index(drop), self.ekf.index(drop)], 1e-12), rep)
             keep_id, drop_id = int(lm.ids[keep]), int(lm.ids[drop])
             held = self.provenance.pop(drop_id, frozenset())
             if held:
@@ -1203,7 +1248,7 @@ class PolySlam:
         slope = d[1 - axis] / d[axis]
         xi_ref = 0.5 * (u0 + u1)
         slot = self.ekf.add_landmark(a[1 - axis] + slope * (xi_ref - a[axis]), np.zeros(3),
-                                     c0_var)
+                                     c0_var, slope, None, c0_var)
         shape = np.zeros(self.config.degree)
         shape[-1] = slope
         self.landmarks.append(axis, xi_ref, shape, (u0, u1), self.step_count, confirmed=True)
@@ -1213,9 +1258,9 @@ class PolySlam:
     def landmark_fit(self, slot: int) -> PolyFit:
         lm = self.landmarks
         return PolyFit(axis=int(lm.axis[slot]), xi_ref=float(lm.xi_ref[slot]),
-                       shape=lm.shape[slot].copy(), c0=float(self.ekf.x[3 + slot]),
+                       shape=lm.shape[slot].copy(), c0=float(self.ekf.x[self.ekf.index(slot)]),
                        domain=(float(lm.domain[slot, 0]), float(lm.domain[slot, 1])),
-                       c0_var=float(self.ekf.P[3 + slot, 3 + slot]), rms_m=0.0)
+                       c0_var=float(self.ekf.P[self.ekf.index(slot), self.ekf.index(slot)]), rms_m=0.0)
 
     def export_map(self) -> list[dict]:
         """The map as documented in docs/map-export.md (robot's own start frame)."""

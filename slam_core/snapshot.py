@@ -85,7 +85,7 @@ class SnapshotError(PolyslamError, ValueError):
 def max_snapshot_bytes(config: SlamConfig) -> int:
     """An upper bound of the snapshot size under ``config`` (a larger file is refused
     before it is read)."""
-    dim = 3 + config.max_landmarks
+    dim = 3 + (2 if config.slope_states else 1) * config.max_landmarks
     arrays = 8 * (dim * dim + dim * (8 + config.degree + 3 * (config.eps_bad + 1))
                   + config.max_clusters * (7 * (config.eps_cluster + 1) + 2)
                   + 3 * config.max_landmarks * MAX_PROVENANCE_PER_LANDMARK)
@@ -137,7 +137,8 @@ def check_meta(meta: Mapping[str, Any]) -> None:
 def slam_to_plain(slam: PolySlam) -> dict[str, np.ndarray]:
     """Copy of the filter's complete mutable state.
 
-    Keys: ``ekf.x`` (N,), ``ekf.P`` (N, N), N = 3 + n landmarks (+ 3 with the odometry
+    Keys: ``ekf.x`` (N,), ``ekf.P`` (N, N), N = 3 + n landmarks (3 + 2 n with slope
+    states; + 3 with the odometry
     calibration); ``lm.*`` the first n rows
     of each :class:`~slam_core.landmarks.LandmarkStore` array and ``lm.next_id``;
     ``cl.*`` the whole :class:`~slam_core.clusters.ClusterSet` (empty clusters included:
@@ -260,7 +261,7 @@ def _provenance_from_plain(plain: Mapping[str, np.ndarray], ids: np.ndarray, con
 
 def _expected_layout(config: SlamConfig, n: int) -> dict[str, tuple[str, tuple[int, ...]]]:
     """dtype and shape of every plain key for ``n`` landmarks."""
-    dim = 3 + n + (3 if config.odometry_calibration else 0)
+    dim = 3 + (2 if config.slope_states else 1) * n + (3 if config.odometry_calibration else 0)
     f8, i8, i1 = "<f8", "<i8", "|i1"
     capacity = config.eps_cluster + 1
     return {
@@ -324,9 +325,13 @@ def slam_from_plain(plain: Mapping[str, np.ndarray], config: SlamConfig) -> Poly
     x = plain.get("ekf.x")
     _check(isinstance(x, np.ndarray) and x.ndim == 1 and len(x) >= 3, "ekf.x",
            "missing or not a 1-d array of at least 3 values")
-    n = len(x) - 3 - (3 if config.odometry_calibration else 0)
-    _check(n >= 0, "ekf.x", f"{len(x)} values: too few for the pose and the odometry "
-           "calibration of this configuration")
+    per = 2 if config.slope_states else 1  # states per landmark
+    landmark_states = len(x) - 3 - (3 if config.odometry_calibration else 0)
+    n = landmark_states // per
+    _check(landmark_states >= 0, "ekf.x", f"{len(x)} values: too few for the pose and the "
+           "odometry calibration of this configuration")
+    _check(landmark_states % per == 0, "ekf.x", f"{len(x)} values: not two states per "
+           "landmark (slope_states)")
     _check(n <= config.max_landmarks, "ekf.x",
            f"{n} landmarks exceed max_landmarks = {config.max_landmarks}")
     layout = _expected_layout(config, n)

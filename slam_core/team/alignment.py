@@ -73,7 +73,7 @@ def own_map_samples_stepwise(slam: PolySlam, spacing_m: float = 0.02, per_unit: 
     count = lm.count
     axes, xi_refs = lm.axis[:count].copy(), lm.xi_ref[:count].copy()
     shapes, domains = lm.shape[:count].copy(), lm.domain[:count].copy()
-    c0s = slam.ekf.x[3:3 + count].copy()
+    c0s = slam.ekf.c0[:count].copy()
     for slot in range(count):
         if slot and slot % per_unit == 0:
             yield
@@ -241,7 +241,7 @@ def align_maps_stepwise(transform: FrameTransform, chains_l: list[np.ndarray],
     first step only (its map's samples, the variances used): it may move on between the
     steps."""
     # what is read of slam, at the first step (its samples are copied then too)
-    own_var = np.diag(slam.ekf.P)[3:3 + slam.landmarks.count].copy()
+    own_var = np.diag(slam.ekf.P)[slam.ekf.index(np.arange(slam.landmarks.count))].copy()
     heading_var = float(slam.ekf.P[2, 2]) + heading_var_l
     own, normals, own_slots = yield from own_map_samples_stepwise(slam)
     pts_l = []

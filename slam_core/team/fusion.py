@@ -131,7 +131,7 @@ def overlap_offset(slam: PolySlam, slot: int, points_j: np.ndarray, points_l: np
         return None
     u, v, p_l = u[inside], v[inside], points_l[inside]
     w = u - lm.xi_ref[slot]
-    resid = v - polyval(lm.shape[slot], float(slam.ekf.x[3 + slot]), w)
+    resid = v - polyval(lm.shape[slot], float(slam.ekf.x[slam.ekf.index(slot)]), w)
     slope = polyder(lm.shape[slot], w)
     # the offset at fixed u moves by  dp[v] - p'(u) dp[u]  for a point displacement dp
     e = np.zeros((len(u), 2))
@@ -206,7 +206,7 @@ def fuse(slam: PolySlam, transform_prior: FrameTransform, rest_cov: np.ndarray,
         R = np.empty(k + len(angled))
         dt = t_offset()
         for i, ov in enumerate(overlaps):
-            q = 3 + ov.slot
+            q = ekf.index(ov.slot)
             H[i, q] = 1.0
             H[i, t_cols] = -ov.g_t
             # y = z - h(Z_hat) = (c0_q_hat + d) - (c0_q_hat - g_T (t_hat - t_a))
@@ -261,10 +261,12 @@ def fuse(slam: PolySlam, transform_prior: FrameTransform, rest_cov: np.ndarray,
     dt = t_offset()
     # where the old state's entries are as landmarks are added: the odometry calibration,
     # if any, stays last in the state and moves by one place per landmark
-    n_before = 3 + ekf.n_landmarks
+    per = ekf.per_landmark  # states per landmark: c0 (and with slope states b_1)
+    n_before = 3 + per * ekf.n_landmarks
     old_rows = np.arange(n) if ekf.n_calibration else slice(0, n)
-    added_rows = np.empty(len(new), np.intp)  # state rows and g's of the landmarks added
-    added_g = np.empty((len(new), 3))
+    # state rows of the landmarks added and their Jacobians d(state)/dt
+    added_rows = np.empty(per * len(new), np.intp)
+    added_g = np.empty((per * len(new), 3))
     n_added = 0
     for cand in new:
         if ekf.n_landmarks >= ekf.max_landmarks:
@@ -277,20 +279,34 @@ def fuse(slam: PolySlam, transform_prior: FrameTransform, rest_cov: np.ndarray,
         if var > new_max_std_m**2:
             result.withheld += 1
             continue
-        slot = ekf.add_landmark(c0, np.zeros(3), var)
-        m = 3 + slot
+        if per == 1:
+            slot = ekf.add_landmark(c0, np.zeros(3), var)
+            G_t = g[None, :]
+        else:
+            # the received curve turns with t's heading (PolySlam._slope_pose_jacobian)
+            b1 = float(cand.fit.shape[-1])
+            g_slope = np.array([0.0, 0.0, (1.0 + b1 * b1) * (1.0 if cand.fit.axis == 0
+                                                           else -1.0)])
+            slope_var = float(g_slope @ PZ[t_cols, t_cols] @ g_slope) + cand.fit.slope_var
+            slot = ekf.add_landmark(c0, np.zeros(3), var, b1, None, slope_var)
+            G_t = np.vstack([g, g_slope])  # c0 and slope correlated through t (below)
+        m = ekf.index(slot)
         Pn = ekf.P
         if ekf.n_calibration:
-            old_rows[n_before:] = np.arange(n_before, n) + n_added + 1
-        Pn[m, old_rows] = Pn[old_rows, m] = g @ PZ[t_cols, :n]
-        if n_added:  # with the other new landmarks, through t (vectorised: up to ~100)
-            rows = added_rows[:n_added]
-            Pn[m, rows] = Pn[rows, m] = added_g[:n_added] @ (g @ PZ[t_cols, t_cols])
-        added_rows[n_added], added_g[n_added] = m, g
-        n_added += 1
+            old_rows[n_before:] = np.arange(n_before, n) + per * (n_added // per + 1)
+        for j in range(per):
+            gj = G_t[j]
+            Pn[m + j, old_rows] = Pn[old_rows, m + j] = gj @ PZ[t_cols, :n]
+            if n_added:  # with the other new landmarks, through t (vectorised: up to ~100)
+                rows = added_rows[:n_added]
+                Pn[m + j, rows] = Pn[rows, m + j] = \
+                    added_g[:n_added] @ (gj @ PZ[t_cols, t_cols])
+            added_rows[n_added], added_g[n_added] = m + j, gj
+            n_added += 1
         # a teammate's landmark: its sensors confirmed it (slam_core/lifecycle.py)
         slam.landmarks.append(cand.fit.axis, cand.fit.xi_ref, cand.fit.shape,
                               cand.fit.domain, slam.step_count, confirmed=True)
         result.created += 1
         result.created_tags.append((slot, cand.tag))
+    slam.sync_slopes()
     return result
