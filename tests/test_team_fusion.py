@@ -11,6 +11,7 @@ import math
 import numpy as np
 import pytest
 
+from slam_core.config import SlamConfig
 from slam_core.geometry import compose, inverse, transform_points
 from slam_core.metrics import nees_band
 from slam_core.slam import PolySlam
@@ -38,7 +39,7 @@ def _true_c0(slam: PolySlam, slot: int, wall: tuple[np.ndarray, np.ndarray]) -> 
 
 
 def _wall_of(slam: PolySlam, slot: int, walls) -> tuple[np.ndarray, np.ndarray]:
-    mid = slam.landmarks.curve_points(slot, slam.ekf.x[3 + slot], 3)[1]
+    mid = slam.landmarks.curve_points(slot, slam.ekf.c0[slot], 3)[1]
     def dist(w):
         a, b = w
         e = b - a
@@ -47,26 +48,36 @@ def _wall_of(slam: PolySlam, slot: int, walls) -> tuple[np.ndarray, np.ndarray]:
     return min(walls, key=dist)
 
 
-def _noisy_wall(rng, wall, frame_pose):
-    """The wall in a robot's frame, shifted along its normal by N(0, WALL_VAR)."""
+def _noisy_wall(rng, wall, frame_pose, turned: bool = False):
+    """The wall in a robot's frame, shifted along its normal by N(0, WALL_VAR); ``turned``:
+    first turned about its middle so that its slope's error has the variance WALL_VAR (as
+    ``insert_line`` states it to a filter with slope states)."""
     a, b = transform_points(inverse(frame_pose), np.array(wall))
+    if turned:
+        d = b - a
+        angle = rng.normal(0.0, math.sqrt(WALL_VAR)) / (1.0 + (min(abs(d[0]), abs(d[1]))
+                                                             / max(abs(d[0]), abs(d[1]))) ** 2)
+        c, s = math.cos(angle), math.sin(angle)
+        mid = 0.5 * (a + b)
+        a, b = (np.array([[c, s], [-s, c]]).T @ (np.stack([a, b]) - mid).T).T + mid
     e = (b - a) / np.hypot(*(b - a))
     shift = np.array([-e[1], e[0]]) * rng.normal(0.0, math.sqrt(WALL_VAR))
     return a + shift, b + shift
 
 
 def _scenario(seed: int, align: bool, angle_rows: bool = False, own_fixed: bool = False,
-              keep: list | None = None):
+              keep: list | None = None, config: SlamConfig | None = None):
     rng = np.random.default_rng(seed)
     start_l = np.array([rng.uniform(-2, 2), rng.uniform(-2, 2), rng.uniform(-math.pi, math.pi)])
     now_j = np.array([1.0, 0.5, rng.uniform(-math.pi, math.pi)])
     now_l = now_j + np.array([*rng.uniform(0.6, 1.0, 2) * rng.choice([-1, 1], 2), 0.0])
     now_l[2] = rng.uniform(-math.pi, math.pi)
-    slam_j, slam_l = PolySlam(), PolySlam()
+    slam_j, slam_l = PolySlam(config), PolySlam(config)
+    turned = slam_j.ekf.per_landmark == 2
     for wall in (SHARED, ONLY_J):
-        slam_j.insert_line(*_noisy_wall(rng, wall, np.zeros(3)), WALL_VAR)
+        slam_j.insert_line(*_noisy_wall(rng, wall, np.zeros(3), turned), WALL_VAR)
     for wall in (SHARED, ONLY_L):
-        slam_l.insert_line(*_noisy_wall(rng, wall, start_l), WALL_VAR)
+        slam_l.insert_line(*_noisy_wall(rng, wall, start_l, turned), WALL_VAR)
     # estimated poses: truth plus a draw from the stated covariance
     true_j, true_l = now_j, compose(inverse(start_l), now_l)
     for slam, true in ((slam_j, true_j), (slam_l, true_l)):
@@ -89,7 +100,13 @@ def _nees(slam: PolySlam, true_pose: np.ndarray) -> tuple[float, int]:
     truth = np.empty(slam.ekf.dim)
     truth[:3] = true_pose
     for slot in range(slam.landmarks.count):
-        truth[3 + slot] = _true_c0(slam, slot, _wall_of(slam, slot, (SHARED, ONLY_J, ONLY_L)))
+        wall = _wall_of(slam, slot, (SHARED, ONLY_J, ONLY_L))
+        q = slam.ekf.index(slot)
+        truth[q] = _true_c0(slam, slot, wall)
+        if slam.ekf.per_landmark == 2:  # slope states: the wall's slope on the axis
+            axis = int(slam.landmarks.axis[slot])
+            d = wall[1] - wall[0]
+            truth[q + 1] = d[1 - axis] / d[axis]
     e = truth - slam.ekf.x
     e[2] = math.remainder(e[2], 2 * math.pi)
     return float(e @ np.linalg.solve(slam.ekf.P, e)), slam.ekf.dim
@@ -114,6 +131,29 @@ def test_fused_state_is_consistent_over_seeds(align, angle_rows, own_fixed):
     lo = min(nees_band(d, 100, 0.999)[0] / d for d in dims)
     hi = max(nees_band(d, 100, 0.999)[1] / d for d in dims)
     assert lo <= float(np.mean(values)) <= hi
+
+
+def test_fused_state_with_slope_states_is_not_over_confident_over_seeds():
+    """The same with slope states (slam_core.config.slope_states): a received landmark's
+    slope enters with the transform's heading uncertainty and correlations.  One-sided: the
+    wire carries no slope variance, so the received slope takes the variance of the
+    receiver's refit of the piece instead, which is larger than the sender's here (its
+    NEES is ~0.2 of its dof), and the mean NEES/dim lies below the band's lower end."""
+    values, dims = [], set()
+    created = 0
+    for seed in range(100):
+        slam, true_pose, report = _scenario(seed, align=True,
+                                            config=SlamConfig(slope_states=True))
+        created += report.created
+        assert slam.ekf.per_landmark == 2
+        n = slam.landmarks.count
+        np.testing.assert_array_equal(slam.landmarks.shape[:n, -1], slam.ekf.slope)
+        value, dim = _nees(slam, true_pose)
+        values.append(value / dim)
+        dims.add(dim)
+    assert created >= 90
+    hi = max(nees_band(d, 100, 0.999)[1] / d for d in dims)
+    assert float(np.mean(values)) <= hi
 
 
 def test_fusion_is_what_makes_it_consistent():
