@@ -2,7 +2,8 @@
 
 Separate from the measurement model: the caller gives, for each beam, its candidate
 landmarks as already-linearised rows (innovation ``y``, the four non-zeros of ``H``: pose
-and the landmark's ``c0`` slot, measurement variance ``R``), and the state covariance ``P``.
+and the landmark's ``c0`` slot, with slope states a fifth on its slope; measurement variance
+``R``), and the state covariance ``P``.
 Everything here is in terms of these rows, so a different range model (a sonar cone) plugs
 in unchanged.
 
@@ -27,7 +28,8 @@ import numpy as np
 
 @dataclass(frozen=True)
 class Rows:
-    """k linearised range rows: row i touches the pose and ``c0`` of ``slots[i]``."""
+    """k linearised range rows: row i touches the pose and ``c0`` of ``slots[i]`` (and, with
+    ``H_slope``, that landmark's slope)."""
 
     y: np.ndarray
     """(k,) innovations."""
@@ -40,21 +42,43 @@ class Rows:
     R: np.ndarray
     """(k,) measurement variances, or (k, k) their covariance when rows are correlated
     (``SlamConfig.shape_correlation_length_m``)."""
+    H_slope: np.ndarray | None = None
+    """(k,) entries on the slope b_1 of ``slots[i]`` (slope states), or None: c0-only rows."""
+    per_landmark: int = 1
+    """States per landmark of the state the rows refer to (``PolyEKF.per_landmark``): the
+    c0 of slot q is state ``3 + per_landmark q``, its slope (with 2) the next one."""
+
+    def __post_init__(self) -> None:
+        if self.H_slope is not None and self.per_landmark != 2:
+            raise ValueError("slope entries need two states per landmark (slope_states)")
+
+    def c0_index(self) -> np.ndarray:
+        """(k,) state index of each row's c0 (its slope, with slope states, is the next)."""
+        return 3 + self.per_landmark * np.asarray(self.slots)
 
     def take(self, idx: np.ndarray) -> Rows:
         R = self.R[np.ix_(idx, idx)] if self.R.ndim == 2 else self.R[idx]
-        return Rows(self.y[idx], self.H_pose[idx], self.H_c0[idx], self.slots[idx], R)
+        H_slope = None if self.H_slope is None else self.H_slope[idx]
+        return Rows(self.y[idx], self.H_pose[idx], self.H_c0[idx], self.slots[idx], R,
+                    H_slope, self.per_landmark)
 
 
 def innovation_covariance(rows: Rows, P: np.ndarray) -> np.ndarray:
-    """``S = H P Hᵀ + R`` (k, k) from the 3 pose columns and the rows' c0 columns (R the
-    rows' variances, or their full covariance)."""
+    """``S = H P Hᵀ + R`` (k, k) from the 3 pose columns and the rows' c0 columns (and slope
+    columns, with slope entries; R the rows' variances, or their full covariance)."""
     k = len(rows.y)
     cols, where = np.unique(rows.slots, return_inverse=True)
-    gather = np.concatenate([[0, 1, 2], 3 + cols])
+    first = 3 + rows.per_landmark * cols
+    m = len(cols)
+    if rows.H_slope is None:
+        gather = np.concatenate([[0, 1, 2], first])
+    else:
+        gather = np.concatenate([[0, 1, 2], first, first + 1])
     Hs = np.zeros((k, len(gather)))
     Hs[:, :3] = rows.H_pose
     Hs[np.arange(k), 3 + where] = rows.H_c0
+    if rows.H_slope is not None:
+        Hs[np.arange(k), 3 + m + where] = rows.H_slope
     S = Hs @ P[np.ix_(gather, gather)] @ Hs.T
     if rows.R.ndim == 2:
         S += rows.R

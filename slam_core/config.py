@@ -105,8 +105,9 @@ class SlamConfig:
     it was extracted at (correlated with its heading: a heading error rotates the curve) and
     updated by every range on it (dh/db_1 = dh/dc0 (u - xi_ref)).  A fixed slope inherits
     the heading error of the pose it was fitted from and then tells the filter that heading
-    as if it were known.  Beam-aware and paper association only (not with a statistical
-    association, whose iterated and aligned updates use the c0-only rows)."""
+    as if it were known.  Every association: the paper's, the beam-aware one and the
+    statistical one (its candidate rows, gating and iterated update carry the slope
+    entries; the loop-closure, re-finding and coincidence rows stay c0-only)."""
     shape_correlation_length_m: float = 0.0
     """choice (issue 14): 0 = every range row's shape_noise_std_m is independent (the
     paper's diagonal R); > 0: rows of one step on the same landmark share it, correlated by
@@ -331,9 +332,6 @@ def validate(cfg: SlamConfig, source: str = "") -> None:
                f"expected true or false, got {getattr(cfg, name)!r}", source)
     _check(not cfg.calibration_consider or cfg.odometry_calibration, "calibration_consider",
            "needs odometry_calibration = true (the states it considers)", source)
-    _check(not cfg.slope_states or cfg.association == "euclidean", "slope_states",
-           "needs association = \"euclidean\" (the statistical association's rows have no "
-           "slope term)", source)
     _check(1 <= cfg.degree <= 5, "degree", f"must be 1..5, got {cfg.degree}", source)
     _check(cfg.eps_cluster > cfg.degree, "eps_cluster", "must exceed the polynomial degree",
            source)

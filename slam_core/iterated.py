@@ -20,7 +20,7 @@ pairing linearised at ``pose``; association statistics are in :mod:`slam_core.as
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -68,7 +68,7 @@ def iterate_association(P: np.ndarray, prior_pose: np.ndarray,
         dx = prior_pose - pose
         dx[2] = wrap_angle(dx[2])
         y = rows.y - rows.H_pose @ dx
-        rows = Rows(y, rows.H_pose, rows.H_c0, rows.slots, rows.R)
+        rows = replace(rows, y=y)
         S = innovation_covariance(rows, P)
         d2 = y * y / np.diag(S)
         if joint_gates is None:
@@ -95,7 +95,11 @@ def iterate_association(P: np.ndarray, prior_pose: np.ndarray,
 
 def _pose_PHt(rows: Rows, P: np.ndarray) -> np.ndarray:
     """(3, k) pose rows of P Hᵀ."""
-    return P[:3, :3] @ rows.H_pose.T + P[:3, 3 + rows.slots] * rows.H_c0
+    cols = rows.c0_index()
+    PHt = P[:3, :3] @ rows.H_pose.T + P[:3, cols] * rows.H_c0
+    if rows.H_slope is not None:
+        PHt += P[:3, cols + 1] * rows.H_slope
+    return PHt
 
 
 __all__ = ["IteratedResult", "iterate_association"]

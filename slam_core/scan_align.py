@@ -332,8 +332,10 @@ class CurveTarget:
     @classmethod
     def from_store(cls, store, c0: np.ndarray, slots: np.ndarray,
                    domain_margin_m: float = 0.1) -> CurveTarget:
-        """The given slots of a :class:`~slam_core.landmarks.LandmarkStore`; ``c0`` the
-        state's landmark part (``x[3:]``)."""
+        """The given slots of a :class:`~slam_core.landmarks.LandmarkStore`; ``c0`` (n,) the
+        landmarks' c0 from the state (``PolyEKF.c0``).  With slope states the store's shapes
+        already hold the estimated slopes (``PolySlam.sync_slopes``), so the target is the
+        current map either way; the alignment keeps it fixed."""
         return cls(store.axis[slots], store.xi_ref[slots], store.shape[slots],
                    store.domain[slots], c0[slots], domain_margin_m)
 

@@ -336,7 +336,7 @@ class PolySlam:
         associated = np.zeros(len(sensors), bool)
         if res.rows is not None:
             r = res.rows
-            accepted = ekf.update(r.y, r.H_pose, r.H_c0, r.slots, r.R)
+            accepted = ekf.update(r.y, r.H_pose, r.H_c0, r.slots, r.R, H_slope=r.H_slope)
             rep.updates = int(np.count_nonzero(accepted))
             rep.nis, rep.nis_dof = ekf.last_nis, ekf.last_dof
             lifecycle.record_support(lm, np.asarray(r.slots)[accepted], self.step_count,
@@ -584,15 +584,18 @@ class PolySlam:
         if c < err.shape[1]:
             mask &= err <= np.partition(err, c - 1, axis=1)[:, c - 1:c]
         beam, slot = mask.nonzero()
+        per = ekf.per_landmark
         if not len(beam):
             empty = np.zeros(0)
-            return Rows(empty, np.zeros((0, 3)), empty, slot, empty), beam
-        y, H_pose, H_c0, _, ok = self._range_rows(slot, sensors[beam], origins[beam],
-                                                  phis[beam], z[beam])
+            return Rows(empty, np.zeros((0, 3)), empty, slot, empty,
+                        empty if per == 2 else None, per), beam
+        y, H_pose, H_c0, H_slope, ok = self._range_rows(slot, sensors[beam], origins[beam],
+                                                        phis[beam], z[beam])
         beam, slot, y, H_pose, H_c0 = beam[ok], slot[ok], y[ok], H_pose[ok], H_c0[ok]
+        H_slope = None if H_slope is None else H_slope[ok]
         R = self._row_noise(slot, origins[beam], phis[beam], z[beam] - y, H_c0)
         R = np.full(len(y), R) if np.isscalar(R) else R
-        return Rows(y, H_pose.reshape(-1, 3), H_c0, slot, R), beam
+        return Rows(y, H_pose.reshape(-1, 3), H_c0, slot, R, H_slope, per), beam
 
     def _row_noise(self, slots: np.ndarray, origins: np.ndarray, phis: np.ndarray,
                    t: np.ndarray, H_c0: np.ndarray) -> np.ndarray | float:

@@ -6,6 +6,8 @@ refit of rotated points, and the filter's own bookkeeping (shapes follow the sta
 snapshots, configuration errors)."""
 
 import math
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,9 +15,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from mock_hw.world import load_world
+from slam_core.association import Rows, chi2_gates, innovation_covariance
 from slam_core.config import SlamConfig
 from slam_core.ekf import PolyEKF
-from slam_core.errors import ConfigError
+from slam_core.iterated import iterate_association
 from slam_core.polynomial import fit_polynomial
 from slam_core.slam import PolySlam
 from slam_core.snapshot import slam_from_plain, slam_to_plain
@@ -210,6 +213,160 @@ def test_snapshot_round_trip_keeps_the_slope_states():
     np.testing.assert_array_equal(again.ekf.slope, slam.ekf.slope)
 
 
-def test_statistical_association_with_slope_states_is_a_config_error():
-    with pytest.raises(ConfigError, match="slope_states"):
-        SlamConfig(slope_states=True, association="jcbb")
+# ------------------------------------------------------------- the statistical path
+def _dense_H(dim: int, rows: Rows) -> np.ndarray:
+    """The rows as a dense (k, dim) H of a state with two states per landmark."""
+    k = len(rows.y)
+    H = np.zeros((k, dim))
+    H[:, :3] = rows.H_pose
+    H[np.arange(k), 3 + 2 * rows.slots] += rows.H_c0
+    if rows.H_slope is not None:
+        H[np.arange(k), 4 + 2 * rows.slots] += rows.H_slope
+    return H
+
+
+def _random_rows(rng: np.random.Generator, n: int, k: int, slope: bool) -> Rows:
+    return Rows(rng.normal(size=k) * 0.05, rng.normal(size=(k, 3)), rng.normal(size=k),
+                rng.integers(0, n, size=k), rng.uniform(1e-4, 1e-3, size=k),
+                rng.normal(size=k) if slope else None, per_landmark=2)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**20), n=st.integers(1, 12), k=st.integers(1, 6),
+       slope=st.booleans(), calibration=st.booleans())
+def test_innovation_covariance_with_slope_entries_equals_dense(seed, n, k, slope,
+                                                               calibration):
+    """The association's S of rows on a two-states-per-landmark state, with slope entries
+    or c0-only (the loop-closure kind), is the dense H P Hᵀ + R; a subset's is its block."""
+    rng = np.random.default_rng(seed)
+    ekf = random_slope_filter(rng, n, calibration)
+    rows = _random_rows(rng, n, k, slope)
+    H = _dense_H(ekf.dim, rows)
+    S = innovation_covariance(rows, ekf.P)
+    np.testing.assert_allclose(S, H @ ekf.P @ H.T + np.diag(rows.R), atol=1e-12)
+    sub = np.arange(k)[::2]
+    np.testing.assert_allclose(innovation_covariance(rows.take(sub), ekf.P),
+                               S[np.ix_(sub, sub)], atol=1e-12)
+
+
+def test_slope_entries_on_a_one_state_per_landmark_layout_are_an_error():
+    with pytest.raises(ValueError, match="two states per landmark"):
+        Rows(np.zeros(1), np.zeros((1, 3)), np.zeros(1), np.zeros(1, np.int64), np.ones(1),
+             np.zeros(1))
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**20), n=st.integers(2, 10), k=st.integers(1, 5),
+       joint=st.booleans())
+def test_iterated_update_with_slope_entries_equals_dense_textbook(seed, n, k, joint):
+    """A linear range model (rows that do not change with the linearisation point): every
+    beam has its true pairing and a decoy far outside the gate.  The iterated update picks
+    the true rows, its second linearisation point is the dense textbook posterior's pose
+    (``P Hᵀ S⁻¹ y`` with the slope columns), and the filter's update with the chosen rows
+    is the dense textbook update."""
+    rng = np.random.default_rng(seed)
+    ekf = random_slope_filter(rng, n)
+    true = _random_rows(rng, n, k, slope=True)
+    decoy = replace(true, y=true.y + 50.0 * np.sqrt(np.diag(innovation_covariance(true, ekf.P))),
+                    slots=(true.slots + 1) % n)
+    both = Rows(*(np.concatenate([getattr(true, f), getattr(decoy, f)])
+                  for f in ("y", "H_pose", "H_c0", "slots", "R", "H_slope")), per_landmark=2)
+    beam = np.concatenate([np.arange(k), np.arange(k)])
+    prior = ekf.pose.copy()
+    seen: list[np.ndarray] = []
+
+    def rows_at(pose: np.ndarray) -> tuple[Rows, np.ndarray]:
+        seen.append(pose.copy())
+        # linear: the innovation at ``pose`` is the prior's minus H_pose (pose - prior)
+        dx = pose - prior
+        return replace(both, y=both.y - both.H_pose @ dx), beam
+
+    res = iterate_association(ekf.P, prior, rows_at, gate_chi2=9.0,
+                              joint_gates=chi2_gates(k) if joint else None,
+                              max_iterations=3, tol_m=1e-9, tol_rad=1e-9)
+    assert res.rows is not None
+    assert sorted(res.beams.tolist()) == list(range(k))
+    order = np.argsort(res.beams)
+    np.testing.assert_allclose(res.rows.y[order], true.y, atol=1e-12)
+    np.testing.assert_array_equal(res.rows.H_slope[order], true.H_slope)
+    H = _dense_H(ekf.dim, true)
+    P, x = ekf.P.copy(), ekf.x.copy()
+    S = H @ P @ H.T + np.diag(true.R)
+    K = P @ H.T @ np.linalg.inv(S)
+    x_ref = x + K @ true.y
+    x_ref[2] = (x_ref[2] + math.pi) % (2 * math.pi) - math.pi
+    assert len(seen) >= 2
+    np.testing.assert_allclose(seen[1], x_ref[:3], atol=1e-10)
+    r = res.rows
+    assert ekf.update(r.y, r.H_pose, r.H_c0, r.slots, r.R, H_slope=r.H_slope).all()
+    np.testing.assert_allclose(ekf.x, x_ref, atol=1e-10)
+    np.testing.assert_allclose(ekf.P, (np.eye(ekf.dim) - K @ H) @ P, atol=1e-10)
+
+
+def _tilted_wall_scan(association: str, slope_states: bool, true_slope: float
+                      ) -> tuple[PolySlam, float]:
+    """A known wall x2 = 1 + b x1 stored with slope 0 (its slope uncertain, std 0.1, the
+    pose nearly exact); 37 thin rays see the true wall of slope ``true_slope`` from the
+    origin.  Returns the filter after one step and the stored shape's slope."""
+    angles = np.radians(np.linspace(45.0, 135.0, 37))
+    cfg = SlamConfig(association=association, sensor_poses=tuple((0.0, 0.0, float(a))
+                                                                 for a in angles),
+                     beam_half_angle_rad=(0.0,), max_range_m=4.0, shape_noise_std_m=0.0,
+                     initial_pose_std=(1e-4, 1e-4, 1e-5), slope_states=slope_states)
+    slam = PolySlam(cfg)
+    slot = slam.insert_line(np.array([-2.0, 1.0]), np.array([2.0, 1.0]), c0_var=1e-6)
+    if slope_states:
+        q = slam.ekf.index(slot) + 1
+        slam.ekf.P[q, q] = 0.1 ** 2
+    z = 1.0 / (np.sin(angles) - true_slope * np.cos(angles))  # ray meets x2 = 1 + b x1
+    slam.step(0.0, 0.0, z)
+    return slam, float(slam.landmarks.shape[slot, -1])
+
+
+@pytest.mark.parametrize("association", ["mahalanobis", "jcbb"])
+def test_statistical_update_estimates_the_slope_of_a_wall(association):
+    """The rows reach the slope: a wall tilted by 0.03 against its stored slope is found
+    tilted (the store's shape follows), its slope variance falls, and the robot, whose pose
+    is known, stays put; without slope states the shape cannot move."""
+    slam, b1 = _tilted_wall_scan(association, True, 0.03)
+    q = slam.ekf.index(0) + 1
+    assert b1 == pytest.approx(0.03, abs=0.003)
+    assert slam.ekf.slope[0] == b1
+    assert slam.ekf.P[q, q] < 0.01 ** 2
+    assert np.hypot(*slam.ekf.pose[:2]) < 1e-3
+    _, fixed = _tilted_wall_scan(association, False, 0.03)
+    assert fixed == 0.0
+
+
+@pytest.mark.parametrize("scan_odometry", [False, True])
+def test_replay_excerpt_with_slope_states(scan_odometry):
+    """The CARMEN replay's estimator (statistical association, iterated update, scan
+    alignment, loop closure) with slope states on the CSAIL excerpt, 37 beams, 3 seeds:
+    the state holds two states per landmark, the shapes follow it, P stays symmetric and
+    positive semi-definite, and the path and map are as accurate as the excerpt's bound
+    without them (test_carmen.test_replay_accuracy_on_the_excerpt)."""
+    from firmware_bridge import carmen_replay as cr
+    from mock_hw.carmen import read_carmen
+
+    log = read_carmen(Path(__file__).parent / "data" / "csail_excerpt.log.gz")
+    reference = cr.CloudReference.from_log(log)
+    ate, nu = [], []
+    agents: dict = {}
+    for seed in range(3):
+        result = cr.replay(log, cr.ReplaySettings(beams_deg=cr.beam_directions(37), seed=seed,
+                                                  scan_odometry=scan_odometry),
+                           overrides={"slope_states": True}, reference=reference,
+                           on_step=lambda team: agents.update(team.agents))
+        slam = agents["r1"].slam
+        n = slam.landmarks.count
+        assert n >= 10 and slam.ekf.dim == 3 + 2 * n
+        np.testing.assert_array_equal(slam.landmarks.shape[:n, -1], slam.ekf.slope)
+        P = slam.ekf.P
+        np.testing.assert_allclose(P, P.T, atol=1e-9)
+        assert np.linalg.eigvalsh(P).min() > -1e-9
+        run = result.runs["r1"]
+        assert run.diverged_steps == 0
+        ate.append(run.ate_rmse_m)
+        nu.append(run.map_error_m)
+    assert float(np.mean(ate)) < 0.4
+    assert float(np.mean(nu)) < 0.15
