@@ -1,8 +1,10 @@
 """The map's shape landmarks, stored in fixed arrays aligned with the EKF's c0 slots.
 
 Slot ``q`` holds the variate axis, ``xi_ref``, the shape coefficients ``b_m..b_1`` and the
-domain of the polynomial whose ``c0`` is ``X[3 + q]``; plus a stable id, a revision
-counter (bumped when the shape changes) and the landmark's ``Q_bad`` set.
+domain of the polynomial whose ``c0`` is ``X[PolyEKF.index(q)]`` (``X[3 + q]`` in the
+paper's state; with slope states ``b_1`` is a state too and the store holds its estimate);
+plus a stable id, a revision counter (bumped when the shape changes) and the landmark's
+``Q_bad`` set.
 """
 
 from __future__ import annotations
