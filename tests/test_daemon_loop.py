@@ -152,6 +152,26 @@ def test_the_recommended_sonar_configuration_runs_resumes_and_replays(tmp_path):
     assert result.digest == snapshot_digest(cfg)
 
 
+def test_slope_states_run_resume_and_replay(tmp_path):
+    """The daemon with slope states (two states per landmark): a run, a restart from its
+    snapshot, and the step log replayed bit for bit across both sessions."""
+    slam = {"slope_states": True}
+    register_url_handler()
+    port = serial.serial_for_url("k3emu://paper?robot=r2&clock=virtual&pace=0&seed=3",
+                                 baudrate=115200, timeout=0.2)
+    make_daemon(make_config(tmp_path, loop={"max_steps": 70}, slam=slam), port).run()
+    cfg = make_config(tmp_path, loop={"max_steps": 140}, slam=slam)
+    second = make_daemon(cfg, port)
+    second.run()
+    lm, ekf = second.slam.landmarks, second.slam.ekf
+    assert second.resumed_from == 70 and second.slam.step_count == 140
+    assert lm.count >= 3 and ekf.dim == 3 + 2 * lm.count
+    np.testing.assert_array_equal(lm.shape[:lm.count, -1], ekf.slope)
+    result = replay_log(cfg.state.dir / "steps.log")
+    assert result.sessions == 2 and result.mismatches == []
+    assert result.digest == snapshot_digest(cfg)
+
+
 def test_resume_continues_the_map_and_the_schedule(tmp_path):
     port = open_port()
     first = make_daemon(make_config(tmp_path, loop={"max_steps": 60}), port)
