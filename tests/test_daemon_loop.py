@@ -130,46 +130,43 @@ def recommended_sonar_settings() -> dict:
     return settings
 
 
+def _run_resume_replay(tmp_path, slam: dict, url: str, steps: int) -> Daemon:
+    """``steps`` daemon steps with ``[slam]`` = ``slam`` on the emulator at ``url``, a restart
+    from the snapshot for ``steps`` more, and the step log replayed bit for bit across both
+    sessions; returns the second daemon."""
+    register_url_handler()
+    port = serial.serial_for_url(url, baudrate=115200, timeout=0.2)
+    make_daemon(make_config(tmp_path, loop={"max_steps": steps}, slam=slam), port).run()
+    cfg = make_config(tmp_path, loop={"max_steps": 2 * steps}, slam=slam)
+    second = make_daemon(cfg, port)
+    second.run()
+    assert second.resumed_from == steps and second.slam.step_count == 2 * steps
+    result = replay_log(cfg.state.dir / "steps.log")
+    assert result.sessions == 2 and result.mismatches == []
+    assert result.digest == snapshot_digest(cfg)
+    return second
+
+
 def test_the_recommended_sonar_configuration_runs_resumes_and_replays(tmp_path):
     """The example config's best-measured sonar settings (echo placement, the odometry
     calibration as consider states) on the honest emulator: a run, a restart from its
     snapshot, and the step log replayed bit for bit across both sessions."""
-    slam = recommended_sonar_settings()
-    register_url_handler()
-    port = serial.serial_for_url("k3emu://paper?robot=r3&clock=virtual&pace=0&seed=2",
-                                 baudrate=115200, timeout=0.2)
-    make_daemon(make_config(tmp_path, loop={"max_steps": 80}, slam=slam), port).run()
-    cfg = make_config(tmp_path, loop={"max_steps": 160}, slam=slam)
-    second = make_daemon(cfg, port)
-    second.run()
+    second = _run_resume_replay(tmp_path, recommended_sonar_settings(),
+                                "k3emu://paper?robot=r3&clock=virtual&pace=0&seed=2", 80)
     ekf = second.slam.ekf
-    assert second.resumed_from == 80 and second.slam.step_count == 160
     assert ekf.n_calibration == 3 and ekf.considered is not None
     assert np.all(ekf.calibration == 0.0)  # considered: never estimated
     assert second.slam.landmarks.count >= 3
-    result = replay_log(cfg.state.dir / "steps.log")
-    assert result.sessions == 2 and result.mismatches == []
-    assert result.digest == snapshot_digest(cfg)
 
 
 def test_slope_states_run_resume_and_replay(tmp_path):
-    """The daemon with slope states (two states per landmark): a run, a restart from its
-    snapshot, and the step log replayed bit for bit across both sessions."""
-    slam = {"slope_states": True}
-    register_url_handler()
-    port = serial.serial_for_url("k3emu://paper?robot=r2&clock=virtual&pace=0&seed=3",
-                                 baudrate=115200, timeout=0.2)
-    make_daemon(make_config(tmp_path, loop={"max_steps": 70}, slam=slam), port).run()
-    cfg = make_config(tmp_path, loop={"max_steps": 140}, slam=slam)
-    second = make_daemon(cfg, port)
-    second.run()
+    """The daemon with slope states (two states per landmark): the same run, restart and
+    replay."""
+    second = _run_resume_replay(tmp_path, {"slope_states": True},
+                                "k3emu://paper?robot=r2&clock=virtual&pace=0&seed=3", 70)
     lm, ekf = second.slam.landmarks, second.slam.ekf
-    assert second.resumed_from == 70 and second.slam.step_count == 140
     assert lm.count >= 3 and ekf.dim == 3 + 2 * lm.count
     np.testing.assert_array_equal(lm.shape[:lm.count, -1], ekf.slope)
-    result = replay_log(cfg.state.dir / "steps.log")
-    assert result.sessions == 2 and result.mismatches == []
-    assert result.digest == snapshot_digest(cfg)
 
 
 def test_resume_continues_the_map_and_the_schedule(tmp_path):
