@@ -85,6 +85,11 @@ class PolyEKF:
         """View (n,) of the landmarks' c0 (slot q is ``x[index(q)]``)."""
         return self._x_buf[3: 3 + self.per_landmark * self.n_landmarks: self.per_landmark]
 
+    def c0_var(self, slot: int) -> float:
+        """Variance of landmark ``slot``'s c0 (its diagonal entry of P)."""
+        i = 3 + self.per_landmark * slot
+        return float(self.P[i, i])
+
     @property
     def slope(self) -> np.ndarray:
         """View (n,) of the landmarks' slopes b_1 (empty without slope states)."""
@@ -278,16 +283,15 @@ class PolyEKF:
         n = self.dim
         P = self._P_buf[: n * n].reshape(n, n)
         cols = np.add(slots, 3) if self.per_landmark == 1 else 3 + 2 * slots
+        with_slope = H_slope is not None and self.per_landmark == 2
         HP = H_pose @ P[:3]
         HP += H_c0[:, None] * P[cols]
-        if H_slope is not None and self.per_landmark == 2:
+        if with_slope:
             HP += H_slope[:, None] * P[cols + 1]
-            S = HP[:, :3] @ H_pose.T
-            S += HP[:, cols] * H_c0
+        S = HP[:, :3] @ H_pose.T
+        S += HP[:, cols] * H_c0
+        if with_slope:
             S += HP[:, cols + 1] * H_slope
-        else:
-            S = HP[:, :3] @ H_pose.T
-            S += HP[:, cols] * H_c0
         if isinstance(R, np.ndarray) and R.ndim == 2:  # correlated rows (shared shape errors)
             S += R
         else:

@@ -40,6 +40,14 @@ class PolyFit:
         return np.append(self.shape, self.c0)
 
 
+def slope_pose_jacobian(axis: int, slope: float) -> np.ndarray:
+    """d b_1 / d pose (3,) of a curve seen from a pose it is rigidly attached to: a heading
+    error turns it, its direction angle by the same amount, so b_1 = tan(angle) (variate x2,
+    ``axis`` 0) or cot(angle) (variate x1) changes by +-(1 + b_1^2); position: none.  The
+    curvature terms are left out (exact for a straight curve)."""
+    return np.array([0.0, 0.0, (1.0 + slope * slope) * (1.0 if axis == 0 else -1.0)])
+
+
 def horner(coef: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Rows of polynomials without their constant term at once:
     ``sum_j coef[j] * w ** (m - j)``, j = 0 .. m-1, with ``coef`` (m, n) broadcast against

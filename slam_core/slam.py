@@ -37,6 +37,7 @@ from slam_core.polynomial import (
     polyval,
     ray_hit,
     sample_curve,
+    slope_pose_jacobian,
 )
 
 SYMMETRIZE_EVERY = 10
@@ -822,8 +823,8 @@ class PolySlam:
         cfg, lm, ekf = self.config, self.landmarks, self.ekf
         bad = lm.qbad[slot, : lm.qbad_count[slot]].copy()
         lm.qbad_count[slot] = 0
-        ref = lm.curve_points(slot, ekf.x[self.ekf.index(slot)], cfg.eps_bad)
-        w_ref = 1.0 / max(ekf.P[self.ekf.index(slot), self.ekf.index(slot)], 1e-12)
+        ref = lm.curve_points(slot, ekf.c0[slot], cfg.eps_bad)
+        w_ref = 1.0 / max(ekf.c0_var(slot), 1e-12)
         pts = np.vstack([bad[:, :2], ref])
         w = np.concatenate([bad[:, 2], np.full(len(ref), w_ref)])
         fit = fit_polynomial(pts, w, cfg.degree, axis=int(lm.axis[slot]),
@@ -854,7 +855,7 @@ class PolySlam:
         if ekf.per_landmark == 2:
             b1 = float(fit.shape[-1])
             if axis_changed:
-                ekf.reset_slope(slot, b1, self._slope_pose_jacobian(fit.axis, b1),
+                ekf.reset_slope(slot, b1, slope_pose_jacobian(fit.axis, b1),
                                 fit.slope_var)
             else:
                 ekf.x[q + 1] = b1
@@ -894,7 +895,7 @@ class PolySlam:
             # choice: the points come from several poses whose errors are not in the
             # state; their c0 is no better known than one range reading
             slot = self.ekf.add_landmark(fit.c0, G, max(fit.c0_var, self._R), b1,
-                                         self._slope_pose_jacobian(fit.axis, b1),
+                                         slope_pose_jacobian(fit.axis, b1),
                                          fit.slope_var)
         except MapFullError:
             rep.map_full += 1
@@ -940,7 +941,7 @@ class PolySlam:
         u = 0.5 * (lo + hi) if hi > lo else min(max(0.5 * sum(fit.domain), lm.domain[slot, 0]),
                                                   lm.domain[slot, 1])
         v_fit = float(polyval(fit.shape, fit.c0, u - fit.xi_ref))
-        v_lm = float(polyval(lm.shape[slot], ekf.x[self.ekf.index(slot)], u - lm.xi_ref[slot]))
+        v_lm = float(polyval(lm.shape[slot], ekf.c0[slot], u - lm.xi_ref[slot]))
         G = self._value_pose_jacobian(a, u, v_fit, float(polyder(fit.shape, u - fit.xi_ref)))
         return v_fit - v_lm, G, max(fit.c0_var, self._R), u
 
@@ -1025,13 +1026,6 @@ class PolySlam:
         e = np.array([[1.0, 0.0], [0.0, 1.0], [-(ref[1] - x2), ref[0] - x1]])
         return e[:, 1 - axis] - slope * e[:, axis]
 
-    @staticmethod
-    def _slope_pose_jacobian(axis: int, slope: float) -> np.ndarray:
-        """d b_1 / d pose of a curve seen from the current pose (rigidly attached to it): a
-        heading error rotates it, its direction angle by the same amount, so
-        b_1 = tan(angle) (variate x2) or cot(angle) (variate x1) changes by +-(1 + b_1^2)."""
-        return np.array([0.0, 0.0, (1.0 + slope * slope) * (1.0 if axis == 0 else -1.0)])
-
     def _c0_pose_jacobian(self, fit: PolyFit) -> np.ndarray:
         """G_x = dc0/dpose, treating the landmark's points as rigidly attached to the
         current pose (choice: the points come from several past poses that are no longer in
@@ -1067,7 +1061,7 @@ class PolySlam:
         a = int(lm.axis[slot])
         u, v = points[:, a], points[:, 1 - a]
         w = u - lm.xi_ref[slot]
-        res = polyval(lm.shape[slot], self.ekf.x[self.ekf.index(slot)], w) - v
+        res = polyval(lm.shape[slot], self.ekf.c0[slot], w) - v
         return np.abs(res) / np.sqrt(1.0 + polyder(lm.shape[slot], w) ** 2)
 
     def _merge_candidate(self, fit: PolyFit, exclude: int) -> int | None:
@@ -1097,7 +1091,7 @@ class PolySlam:
             if self.config.merge_gate_chi2 > 0:
                 # statistical test: gamma against the spread two estimates of one boundary
                 # would show (both c0s, the pose, the cubics' approximation error)
-                var = (fit.c0_var + float(self.ekf.P[self.ekf.index(slot), self.ekf.index(slot)]) + pose_var
+                var = (fit.c0_var + self.ekf.c0_var(slot) + pose_var
                        + 2.0 * self.config.shape_noise_std_m ** 2)
                 if gamma * gamma > self.config.merge_gate_chi2 * var:
                     continue
@@ -1125,7 +1119,7 @@ class PolySlam:
             slot = int(slot)
             if slot == exclude:
                 continue
-            c0 = self.ekf.x[self.ekf.index(slot)]
+            c0 = self.ekf.c0[slot]
             ends_b = lm.curve_points(slot, c0, 2)
             gap = np.min(np.hypot(*(ends_a[:, None, :] - ends_b[None, :, :]).transpose(2, 0, 1)))
             if gap > cfg.merge_gap_m:
@@ -1146,7 +1140,7 @@ class PolySlam:
     def _overlap_error_of_slot_on(self, slot: int, fit: PolyFit) -> float | None:
         """gamma with the roles swapped: points of landmark ``slot`` against ``fit``."""
         lm = self.landmarks
-        pts = lm.curve_points(slot, self.ekf.x[self.ekf.index(slot)], 41)
+        pts = lm.curve_points(slot, self.ekf.c0[slot], 41)
         u = pts[:, fit.axis]
         inside = (u >= fit.domain[0]) & (u <= fit.domain[1])
         if np.count_nonzero(inside) < 2:
@@ -1154,7 +1148,7 @@ class PolySlam:
         ua = pts[inside, lm.axis[slot]]
         if ua.max() - ua.min() < self.config.merge_min_overlap_m:
             return None
-        probe = lm.curve_points(slot, self.ekf.x[self.ekf.index(slot)], 41)[inside]
+        probe = lm.curve_points(slot, self.ekf.c0[slot], 41)[inside]
         idx = np.linspace(0, len(probe) - 1, self.config.degree + 1).round().astype(int)
         probe = probe[idx]
         w = probe[:, fit.axis] - fit.xi_ref
@@ -1167,8 +1161,8 @@ class PolySlam:
         each curve (paper, Section 3.3)."""
         cfg, lm, ekf = self.config, self.landmarks, self.ekf
         a = sample_curve(fit.axis, fit.xi_ref, fit.shape, fit.c0, fit.domain, cfg.eps_bad)
-        b = lm.curve_points(slot, ekf.x[self.ekf.index(slot)], cfg.eps_bad)
-        w_b = 1.0 / max(ekf.P[self.ekf.index(slot), self.ekf.index(slot)], 1e-12)
+        b = lm.curve_points(slot, ekf.c0[slot], cfg.eps_bad)
+        w_b = 1.0 / max(ekf.c0_var(slot), 1e-12)
         pts = np.vstack([a, b])
         w = np.concatenate([np.full(len(a), weight), np.full(len(b), w_b)])
         # c0's row of P describes the landmark on its own variate axis
@@ -1191,8 +1185,8 @@ class PolySlam:
         lo = max(lm.domain[keep, 0], lm.domain[drop, 0])
         hi = min(lm.domain[keep, 1], lm.domain[drop, 1])
         u = 0.5 * (lo + hi)
-        v_keep = float(polyval(lm.shape[keep], ekf.x[self.ekf.index(keep)], u - lm.xi_ref[keep]))
-        v_drop = float(polyval(lm.shape[drop], ekf.x[self.ekf.index(drop)], u - lm.xi_ref[drop]))
+        v_keep = float(polyval(lm.shape[keep], ekf.c0[keep], u - lm.xi_ref[keep]))
+        v_drop = float(polyval(lm.shape[drop], ekf.c0[drop], u - lm.xi_ref[drop]))
         P = ekf.P
         k, d = self.ekf.index(keep), self.ekf.index(drop)
         PHt = P[:, d] - P[:, k]
@@ -1222,14 +1216,14 @@ class PolySlam:
             if other is None:
                 return
             # keep the better-known landmark's slot, drop the other
-            keep, drop = (slot, other) if ekf.P[self.ekf.index(slot), self.ekf.index(slot)] <= ekf.P[
-                self.ekf.index(other), self.ekf.index(other)] else (other, slot)
+            keep, drop = (slot, other) if ekf.c0_var(slot) <= ekf.c0_var(other) \
+                else (other, slot)
             if self.config.coincidence_gate_chi2 > 0:
                 self._coincidence_update(keep, drop, rep)
             lm.confirmed[keep] |= lm.confirmed[drop]
             lm.support[keep] += lm.support[drop]
             self._merge_into(keep, self.landmark_fit(drop),
-                             1.0 / max(ekf.P[self.ekf.index(drop), self.ekf.index(drop)], 1e-12), rep)
+                             1.0 / max(ekf.c0_var(drop), 1e-12), rep)
             keep_id, drop_id = int(lm.ids[keep]), int(lm.ids[drop])
             held = self.provenance.pop(drop_id, frozenset())
             if held:
@@ -1261,9 +1255,9 @@ class PolySlam:
     def landmark_fit(self, slot: int) -> PolyFit:
         lm = self.landmarks
         return PolyFit(axis=int(lm.axis[slot]), xi_ref=float(lm.xi_ref[slot]),
-                       shape=lm.shape[slot].copy(), c0=float(self.ekf.x[self.ekf.index(slot)]),
+                       shape=lm.shape[slot].copy(), c0=float(self.ekf.c0[slot]),
                        domain=(float(lm.domain[slot, 0]), float(lm.domain[slot, 1])),
-                       c0_var=float(self.ekf.P[self.ekf.index(slot), self.ekf.index(slot)]), rms_m=0.0)
+                       c0_var=self.ekf.c0_var(slot), rms_m=0.0)
 
     def export_map(self) -> list[dict]:
         """The map as documented in docs/map-export.md (robot's own start frame)."""

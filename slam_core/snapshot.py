@@ -82,10 +82,15 @@ class SnapshotError(PolyslamError, ValueError):
     """A snapshot (bytes or plain data) is corrupt, truncated or does not fit the filter."""
 
 
+def _states_per_landmark(config: SlamConfig) -> int:
+    """EKF states per landmark: c0, and with slope states its slope (PolyEKF.per_landmark)."""
+    return 2 if config.slope_states else 1
+
+
 def max_snapshot_bytes(config: SlamConfig) -> int:
     """An upper bound of the snapshot size under ``config`` (a larger file is refused
     before it is read)."""
-    dim = 3 + (2 if config.slope_states else 1) * config.max_landmarks
+    dim = 3 + _states_per_landmark(config) * config.max_landmarks
     arrays = 8 * (dim * dim + dim * (8 + config.degree + 3 * (config.eps_bad + 1))
                   + config.max_clusters * (7 * (config.eps_cluster + 1) + 2)
                   + 3 * config.max_landmarks * MAX_PROVENANCE_PER_LANDMARK)
@@ -261,7 +266,7 @@ def _provenance_from_plain(plain: Mapping[str, np.ndarray], ids: np.ndarray, con
 
 def _expected_layout(config: SlamConfig, n: int) -> dict[str, tuple[str, tuple[int, ...]]]:
     """dtype and shape of every plain key for ``n`` landmarks."""
-    dim = 3 + (2 if config.slope_states else 1) * n + (3 if config.odometry_calibration else 0)
+    dim = 3 + _states_per_landmark(config) * n + (3 if config.odometry_calibration else 0)
     f8, i8, i1 = "<f8", "<i8", "|i1"
     capacity = config.eps_cluster + 1
     return {
@@ -325,7 +330,7 @@ def slam_from_plain(plain: Mapping[str, np.ndarray], config: SlamConfig) -> Poly
     x = plain.get("ekf.x")
     _check(isinstance(x, np.ndarray) and x.ndim == 1 and len(x) >= 3, "ekf.x",
            "missing or not a 1-d array of at least 3 values")
-    per = 2 if config.slope_states else 1  # states per landmark
+    per = _states_per_landmark(config)
     landmark_states = len(x) - 3 - (3 if config.odometry_calibration else 0)
     n = landmark_states // per
     _check(landmark_states >= 0, "ekf.x", f"{len(x)} values: too few for the pose and the "

@@ -19,7 +19,7 @@ from slam_core.association import Rows, chi2_gates, innovation_covariance
 from slam_core.config import SlamConfig
 from slam_core.ekf import PolyEKF
 from slam_core.iterated import iterate_association
-from slam_core.polynomial import fit_polynomial
+from slam_core.polynomial import fit_polynomial, slope_pose_jacobian
 from slam_core.slam import PolySlam
 from slam_core.snapshot import slam_from_plain, slam_to_plain
 
@@ -169,7 +169,7 @@ def test_slope_pose_jacobian_is_the_refit_of_rotated_points(axis, b1):
     moved = fit_polynomial(turned, w, 3, axis=axis)
     numeric = (moved.shape[-1] - base.shape[-1]) / dth
     slope = float(base.shape[-1])
-    G = PolySlam._slope_pose_jacobian(axis, slope)
+    G = slope_pose_jacobian(axis, slope)
     assert G[:2].tolist() == [0.0, 0.0]
     assert G[2] == pytest.approx(numeric, rel=1e-4)
 

@@ -445,7 +445,7 @@ class DeltaIntegration:
                         found.append(ov)
                         self._covered.append(_Covered(
                             int(ids[slot]), ov, _curve_of(view, slot),
-                            float(view.ekf.x[view.ekf.index(slot)]), pts[mine], pts_l, entry, pairs))
+                            float(view.ekf.c0[slot]), pts[mine], pts_l, entry, pairs))
                 # a curve we hold (through another robot's transform) may lie farther off
                 known = any(bool(h & pairs) for h in held)
                 reach = cover_m * (3.0 if known else 1.0)
@@ -493,7 +493,7 @@ class DeltaIntegration:
             if _same_curve(c.curve, _curve_of(slam, slot)):
                 # offset = mean(received v - curve(u) - c0): follows c0 exactly
                 ov = replace(c.overlap, slot=slot,
-                             offset_m=c.overlap.offset_m - (float(slam.ekf.x[slam.ekf.index(slot)]) - c.c0))
+                             offset_m=c.overlap.offset_m - (float(slam.ekf.c0[slot]) - c.c0))
             else:
                 ov = overlap_offset(slam, slot, c.points_j, c.points_l, self.linearised,
                                     c.entry.axis, c.entry.c0_var, self.max_sag_m,
@@ -535,8 +535,7 @@ class DeltaIntegration:
             limit_m = min(limit_m, math.sqrt(pose_var))
         elif self.new_below_own == "median":
             lm = slam.landmarks
-            own_var = [float(slam.ekf.P[slam.ekf.index(slot), slam.ekf.index(slot)])
-                       for slot in range(lm.count)
+            own_var = [slam.ekf.c0_var(slot) for slot in range(lm.count)
                        if int(lm.ids[slot]) not in slam.received_ids]
             if own_var:
                 limit_m = min(limit_m, math.sqrt(float(np.median(own_var))))

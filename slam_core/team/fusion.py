@@ -49,7 +49,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from slam_core.geometry import wrap_angle
-from slam_core.polynomial import PolyFit, polyder, polyval
+from slam_core.polynomial import PolyFit, polyder, polyval, slope_pose_jacobian
 from slam_core.slam import PolySlam
 from slam_core.team.transform import FrameTransform
 
@@ -131,7 +131,7 @@ def overlap_offset(slam: PolySlam, slot: int, points_j: np.ndarray, points_l: np
         return None
     u, v, p_l = u[inside], v[inside], points_l[inside]
     w = u - lm.xi_ref[slot]
-    resid = v - polyval(lm.shape[slot], float(slam.ekf.x[slam.ekf.index(slot)]), w)
+    resid = v - polyval(lm.shape[slot], float(slam.ekf.c0[slot]), w)
     slope = polyder(lm.shape[slot], w)
     # the offset at fixed u moves by  dp[v] - p'(u) dp[u]  for a point displacement dp
     e = np.zeros((len(u), 2))
@@ -283,10 +283,9 @@ def fuse(slam: PolySlam, transform_prior: FrameTransform, rest_cov: np.ndarray,
             slot = ekf.add_landmark(c0, np.zeros(3), var)
             G_t = g[None, :]
         else:
-            # the received curve turns with t's heading (PolySlam._slope_pose_jacobian)
+            # the received curve turns with t's heading
             b1 = float(cand.fit.shape[-1])
-            g_slope = np.array([0.0, 0.0, (1.0 + b1 * b1) * (1.0 if cand.fit.axis == 0
-                                                           else -1.0)])
+            g_slope = slope_pose_jacobian(cand.fit.axis, b1)
             slope_var = float(g_slope @ PZ[t_cols, t_cols] @ g_slope) + cand.fit.slope_var
             slot = ekf.add_landmark(c0, np.zeros(3), var, b1, None, slope_var)
             G_t = np.vstack([g, g_slope])  # c0 and slope correlated through t (below)
