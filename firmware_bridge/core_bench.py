@@ -124,9 +124,9 @@ def _capture_rows(slam: PolySlam, world: World) -> tuple:
     captured: list[tuple] = []
     original = slam.ekf.update
 
-    def spy(y, Hp, Hc, slots, R, gate_chi2=math.inf):
+    def spy(y, Hp, Hc, slots, R, gate_chi2=math.inf, **rest):
         captured.append((y.copy(), Hp.copy(), Hc.copy(), slots.copy()))
-        return original(y, Hp, Hc, slots, R, gate_chi2)
+        return original(y, Hp, Hc, slots, R, gate_chi2, **rest)
 
     slam.ekf.update = spy  # instance attribute only, removed below
     try:
