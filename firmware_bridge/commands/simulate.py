@@ -156,8 +156,8 @@ def run_team_mode(args: argparse.Namespace, world: World, config: SlamConfig,
             bar.update()
     team_runs = {rid: [j.team.runs[rid] for j in jobs] for rid in robot_ids}
     single_runs = {rid: [j.single[rid] for j in jobs] for rid in robot_ids}
-    summary = summarize(team_runs, len(seeds), args.seed)
-    alone = summarize(single_runs, len(seeds), args.seed)
+    summary = summarize(team_runs, args.runs, args.seed)  # seeds lost the live one
+    alone = summarize(single_runs, args.runs, args.seed)
     for rid in robot_ids:
         rob = summary["robots"][rid]
         counters = [j.team.counters[rid] for j in jobs]
