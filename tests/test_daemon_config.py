@@ -65,6 +65,27 @@ def test_schedule_from_a_world_and_from_a_schedule_file(tmp_path):
     assert len(cfg.motion.schedule) == 200 and "robot r3" in cfg.motion.schedule_source
 
 
+@pytest.mark.parametrize("world", ["paper-ideal", "room.toml"])
+def test_schedule_from_a_world_that_extends_another(tmp_path, world):
+    """A world whose robots come from the world it extends (paper-ideal, or one of the
+    user's) is a world, not a schedule file without a schedule."""
+    (tmp_path / "room.toml").write_text('extends = "paper"\n[range_sensor]\nmodel = "ray"\n')
+    cfg = load_daemon_config(_write(tmp_path, GOOD + textwrap.dedent(f"""\
+        [motion]
+        plan = "schedule"
+        schedule_file = "{world}"
+        schedule_robot = "r2"
+        """)), environ={})
+    paper = load_daemon_config(_write(tmp_path, GOOD + textwrap.dedent("""\
+        [motion]
+        plan = "schedule"
+        schedule_file = "paper"
+        schedule_robot = "r2"
+        """)), environ={})
+    assert cfg.motion.schedule == paper.motion.schedule and len(cfg.motion.schedule) == 200
+    assert "robot r2" in cfg.motion.schedule_source
+
+
 BAD = [
     ("", 'robot_id = "r1"\n[state]\ndir = "s"\n', "robot.toml: serial.url: missing"),
     ("robot_id = 7\n", None, "robot.toml: robot_id: expected a non-empty string, got 7"),

@@ -409,7 +409,7 @@ def _load_schedule(m: _Reader, ref: str, base_dir: Path, robot: str
         raise m.fail("schedule_file", f"{path}: not a TOML text file (not UTF-8)") from None
     except tomllib.TOMLDecodeError as err:
         raise m.fail("schedule_file", f"{path}: not valid TOML: {err}") from None
-    if "robots" in doc:
+    if "robots" in doc or "extends" in doc:  # a world file (its robots may be its base's)
         try:
             spec = load_world(path).robot(robot)
         except WorldError as err:
