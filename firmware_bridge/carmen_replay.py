@@ -707,8 +707,9 @@ def format_table(summary: dict) -> str:
                      f"{r['landmarks']:9.1f} {format_count(r['map_full_events']):>8}")
     merged = summary.get("merged")
     if merged:
-        lines.append(f"{'team':6} {'':5} {_fmt(merged['ate_rmse_m'], 8, 3)} "
-                     f"{_fmt(merged['map_error_m'], 7, 3)}   all maps together: "
+        lines.append(f"{'team':6} {'':5} {_fmt(merged['ate_rmse_m'], 8, 3)} {'':7} "
+                     + (f"{'':7} " if s.get("scan_odometry") else "")
+                     + f"{_fmt(merged['map_error_m'], 7, 3)}   all maps together: "
                      f"{merged['polynomials']:.0f} polynomials, {format_count(merged['rendezvous'])} "
                      f"rendezvous, {merged['exchange_bytes']:.0f} B exchanged")
         if "single_robot" in merged:

@@ -345,6 +345,28 @@ def test_team_replay_exchanges_maps(csail, csail_reference):
     assert team.merged["polynomials"] > alone.merged["polynomials"]
 
 
+@pytest.mark.parametrize("scan_odometry", [False, True])
+def test_team_row_puts_each_figure_under_its_column(csail, csail_reference, scan_odometry):
+    """The team line's ATE under "ATE [m]", its map error under "nu [m]" (it was printed
+    under "DR ATE"), nothing under the dead-reckoning and laser-odometry columns."""
+    settings = cr.ReplaySettings(beams_deg=cr.beam_directions(37), robots=2, steps=20,
+                                 scan_odometry=scan_odometry)
+    summary = cr.summarize([cr.replay(csail, settings, reference=csail_reference)])
+    head, *rows = cr.format_table(summary).splitlines()[1:]
+    team = next(r for r in rows if r.startswith("team "))
+
+    def under(column: str) -> str:
+        end = head.index(column) + len(column)
+        return team[end - 8:end].strip()
+
+    merged = summary["merged"]
+    assert under("ATE [m]") == f"{merged['ate_rmse_m']:.3f}"
+    assert under("nu [m]") == f"{merged['map_error_m']:.3f}"
+    assert under("DR ATE") == ""
+    if scan_odometry:
+        assert under("LO ATE") == ""
+
+
 # ---------------------------------------------------------------------------- CLI
 def _args(*argv: str) -> argparse.Namespace:
     parser = argparse.ArgumentParser()
