@@ -286,3 +286,29 @@ def test_a_peer_that_leaves_withdraws_its_token(team):
     assert b.proc.wait(timeout=10) == 0
     st = a.poll_status(lambda st: team["fr"].l not in st["status"]["alive"])
     assert "r9" not in st["status"]["alive"]  # killed earlier
+
+
+def test_a_daemon_whose_listen_endpoint_is_taken_says_so_in_one_line(tmp_path):
+    """`polyslam run` with a [team] listen endpoint another process holds: one line naming
+    the robot and the team link, exit status 1 (a restart may find it free), no traceback."""
+    import socket
+
+    write_key(tmp_path / "team.key")
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        port = holder.getsockname()[1]
+        config = tmp_path / "r3.toml"
+        config.write_text(
+            'robot_id = "r3"\n[serial]\nurl = "k3emu://paper?robot=r3&pace=0"\n'
+            '[motion]\nplan = "idle"\n[state]\ndir = "state"\n'
+            f'[team]\nteam = "{TEAM}"\nkey_file = "team.key"\n'
+            f'listen = ["tcp/127.0.0.1:{port}"]\nmulticast_scouting = false\n')
+        proc = subprocess.run([sys.executable, "-m", "firmware_bridge.cli", "-q", "run",
+                               "--config", str(config), "--max-steps", "2"],
+                              capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert proc.returncode == 1, proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr
+    (line,) = proc.stderr.strip().splitlines()
+    assert line.startswith("polyslam: error: r3: team link: cannot open the Zenoh session")
+    assert str(port) in line

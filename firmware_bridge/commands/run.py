@@ -23,11 +23,12 @@ snapshot on start.  Under systemd (Type=notify) it sends READY=1 once its state 
 loaded (so the watchdog also covers the wait for the robot) and WATCHDOG=1 every
 period.  SIGTERM / SIGINT: stop the wheels, snapshot, exit 0.
 
-exit status: 0 stopped (signal, end of the plan, --max-steps); 1 an unexpected error
-(after stopping the wheels); 2 a bad configuration file, a refused snapshot or a state
-directory in use.  Every failed start after the configuration was read sends the stop
-command first (except when another daemon holds the state directory: its robot);
-`polyslam stop --config FILE` sends it after a kill (the unit's ExecStopPost=).
+exit status: 0 stopped (signal, end of the plan, --max-steps); 1 an unexpected error or
+a team link that cannot open (after stopping the wheels); 2 a bad configuration file, a
+refused snapshot or a state directory in use.  Every failed start after the configuration
+was read sends the stop command first (except when another daemon holds the state
+directory: its robot); `polyslam stop --config FILE` sends it after a kill (the unit's
+ExecStopPost=).
 """
 
 
@@ -86,6 +87,11 @@ def run(args: argparse.Namespace) -> int:
 
         live = DaemonView(LiveView(args.rerun, recording=f"run {cfg.robot_id}"), cfg.robot_id)
         daemon.on_step = lambda _timing: live.after_step(daemon.slam, daemon.last_ranges_m)
+    team_errors: tuple[type[Exception], ...] = ()
+    if cfg.team is not None:  # the daemon has imported the team link then anyway
+        from firmware_bridge.teamlink.errors import TransportError
+
+        team_errors = (TransportError,)
     previous = {sig: signal.signal(sig, lambda signum, _frame: daemon.request_stop(
         signal.Signals(signum).name)) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
@@ -93,6 +99,9 @@ def run(args: argparse.Namespace) -> int:
     except StateDirError as err:
         print(f"polyslam: error: {err}", file=sys.stderr)
         return 2
+    except team_errors as err:  # e.g. a listen endpoint in use; the wheels are stopped
+        print(f"polyslam: error: {cfg.robot_id}: team link: {err}", file=sys.stderr)
+        return 1  # not 2: the endpoint may be free at systemd's restart
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
