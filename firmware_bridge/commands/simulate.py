@@ -171,21 +171,20 @@ def run_team_mode(args: argparse.Namespace, world: World, config: SlamConfig,
         if common:
             rob["common_part"] = {
                 "peer": common[0]["peer"],
-                "map_error_m_team": float(np.nanmean([c["team"] for c in common])),
-                "map_error_m_single": float(np.nanmean([c["single"] for c in common])),
+                "map_error_m_team": _nanmean([c["team"] for c in common]),
+                "map_error_m_single": _nanmean([c["single"] for c in common]),
                 "runs_better_with_team": int(sum(c["team"] < c["single"] for c in common)),
                 "runs_at_least_as_good_with_team": int(sum(c["team"] <= c["single"]
                                                            for c in common)),
                 # the part the robot mapped alone (its own evidence) and the rest
-                "own_part_map_error_m_team": float(np.nanmean([c["own_team"] for c in common])),
-                "own_part_map_error_m_single": float(np.nanmean([c["own_single"]
-                                                                 for c in common])),
+                "own_part_map_error_m_team": _nanmean([c["own_team"] for c in common]),
+                "own_part_map_error_m_single": _nanmean([c["own_single"] for c in common]),
                 "own_part_runs_at_least_as_good_with_team": int(sum(
                     c["own_team"] <= c["own_single"] for c in common)),
-                "rest_map_error_m_team": float(np.nanmean([c["rest_team"] for c in common])),
-                "rest_share_team": float(np.nanmean([c["rest_share"] for c in common])),
-                "coverage_team": float(np.nanmean([c["coverage_team"] for c in common])),
-                "coverage_single": float(np.nanmean([c["coverage_single"] for c in common])),
+                "rest_map_error_m_team": _nanmean([c["rest_team"] for c in common]),
+                "rest_share_team": _nanmean([c["rest_share"] for c in common]),
+                "coverage_team": _nanmean([c["coverage_team"] for c in common]),
+                "coverage_single": _nanmean([c["coverage_single"] for c in common]),
                 "runs": len(common),
             }
     exchanges = [ex for j in jobs for ex in j.team.exchanges]
@@ -234,8 +233,8 @@ def summarize(runs: dict[str, list[RobotRun]], n_runs: int, seed: int) -> dict:
             "step_ms_p99": float(np.percentile(steps, 99) * 1e3),
             "landmarks": float(np.mean([p["landmarks"] for p in per])),
             "coverage": float(np.mean([p["coverage"] for p in per])),
-            "phantom_share": float(np.nanmean([p["phantom_share"] for p in per])),
-            "phantom_far_share": float(np.nanmean([p["phantom_far_share"] for p in per])),
+            "phantom_share": _nanmean([p["phantom_share"] for p in per]),
+            "phantom_far_share": _nanmean([p["phantom_far_share"] for p in per]),
             "final_error_m": float(np.mean([p["final_error_m"] for p in per])),
             "final_error_m_max": float(np.max([p["final_error_m"] for p in per])),
             "dead_reckoning_final_error_m": float(np.mean([p["dead_reckoning_final_error_m"]
@@ -249,6 +248,13 @@ def summarize(runs: dict[str, list[RobotRun]], n_runs: int, seed: int) -> dict:
                                         _pose_deg(per[0]["true_start_pose"]), strict=True)),
         }
     return {"runs": n_runs, "seed": seed, "robots": robots}
+
+
+def _nanmean(values: list[float]) -> float:
+    """Mean of the values that are not NaN; NaN, without numpy's warning, when none is
+    (a robot that mapped nothing, a shared boundary one robot never mapped)."""
+    known = [v for v in values if not np.isnan(v)]
+    return float(np.mean(known)) if known else float("nan")
 
 
 def _pose_deg(pose: list[float]) -> list[float]:
