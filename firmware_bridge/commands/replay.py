@@ -106,7 +106,8 @@ def add_carmen_arguments(parser: argparse.ArgumentParser) -> None:
                             "Khepera III ultrasound directions -90,-45,0,45,90 deg")
     beams.add_argument("--angles", type=_angles, metavar="A,B,...",
                        help="use the laser beams nearest these directions (deg, 0 = ahead, "
-                            "positive to the left)")
+                            "positive to the left; a list that starts with a negative angle "
+                            "takes '=': --angles=-90,0,90)")
     p("--fov-deg", type=positive_float, default=180.0, metavar="DEG",
       help="field of view the --beams are spread over (default 180)")
     p("--max-range", type=positive_float, default=None, metavar="M",
