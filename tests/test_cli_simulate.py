@@ -65,19 +65,14 @@ def test_unknown_robot_is_exit_2(capsys):
     assert "r9" in capsys.readouterr().err
 
 
-def test_a_team_that_maps_nothing_reports_without_numpy_warnings(tmp_path, capsys):
+def test_a_team_that_maps_nothing_reports_without_numpy_warnings(blind_pair_world, tmp_path,
+                                                                  capsys):
     """Two robots that see no wall in 6 steps: no landmark, no phantom share, no shared
     boundary mapped alone. The figures are NaN; stderr carries no "Mean of empty slice"."""
-    world = tmp_path / "pair.toml"
-    world.write_text('extends = "paper-ideal"\n'
-                     '[[robots]]\nid = "a"\nstart_pose = [1.0, 1.0, 0.0]\n'
-                     'schedule = [[0.05, 0.0, 6]]\n'
-                     '[[robots]]\nid = "b"\nstart_pose = [1.5, 1.0, 180.0]\n'
-                     'schedule = [[0.05, 0.0, 6]]\n')
     summary = tmp_path / "team.json"
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)
-        assert cli.main(["simulate", "--world", str(world), "--workers", "1",
+        assert cli.main(["simulate", "--world", str(blind_pair_world), "--workers", "1",
                          "--json", str(summary)]) == 0
     robots = json.loads(summary.read_text())["robots"]
     assert robots["a"]["landmarks"] == 0 and math.isnan(robots["a"]["phantom_share"])

@@ -251,18 +251,12 @@ def test_step_log_replay_is_logged_like_the_daemon(tmp_path):
     assert np.allclose(xy, daemon.slam.ekf.pose[:2], atol=1e-6)  # the replay is exact
 
 
-def test_simulate_rerun_in_team_mode_counts_every_run(tmp_path, capsys):
+def test_simulate_rerun_in_team_mode_counts_every_run(blind_pair_world, tmp_path, capsys):
     """The seed logged to the view is one of the --runs: the table and the JSON count it
     (they said 0 runs for --runs 1, N - 1 for N)."""
-    world = tmp_path / "pair.toml"
-    world.write_text('extends = "paper-ideal"\n'
-                     '[[robots]]\nid = "a"\nstart_pose = [1.0, 1.0, 0.0]\n'
-                     'schedule = [[0.05, 0.0, 6]]\n'
-                     '[[robots]]\nid = "b"\nstart_pose = [1.5, 1.0, 180.0]\n'
-                     'schedule = [[0.05, 0.0, 6]]\n')
     path, js = tmp_path / "team.rrd", tmp_path / "team.json"
-    assert cli.main(["simulate", "--world", str(world), "--runs", "2", "--workers", "1",
-                     "--rerun", str(path), "--json", str(js)]) == 0
+    assert cli.main(["simulate", "--world", str(blind_pair_world), "--runs", "2",
+                     "--workers", "1", "--rerun", str(path), "--json", str(js)]) == 0
     out = capsys.readouterr().out
     assert "2 run(s) from seed 0, team exchange on" in out
     summary = json.loads(js.read_text())
