@@ -107,7 +107,8 @@ class SlamConfig:
     the heading error of the pose it was fitted from and then tells the filter that heading
     as if it were known.  Every association: the paper's, the beam-aware one and the
     statistical one (its candidate rows, gating and iterated update carry the slope
-    entries; the loop-closure, re-finding and coincidence rows stay c0-only)."""
+    entries; the loop-closure, re-finding and coincidence rows stay c0-only unless
+    loop_slope_rows)."""
     shape_correlation_length_m: float = 0.0
     """choice (issue 14): 0 = every range row's shape_noise_std_m is independent (the
     paper's diagonal R); > 0: rows of one step on the same landmark share it, correlated by
@@ -143,6 +144,20 @@ class SlamConfig:
     boundary, and too close to it to be a new one."""
     refind_max_angle_deg: float = 5.0
     """refind: the curves' directions may differ by 3 sigma_theta plus this."""
+    loop_merge_extends: bool = False
+    """choice (issue 14): False = the paper (a new curve that re-found a landmark is merged
+    into it by a weighted LMS refit through points of both, whose shape then moves by what
+    the filter did not estimate: the map bends towards the new curve's pose); True = after
+    an applied loop-closure or re-finding update the landmark keeps its estimated curve and
+    only its domain grows over the new one (the curve re-expressed at the new domain's
+    middle: an exact linear change of its c0 and slope entries of x and P)."""
+    loop_slope_rows: bool = False
+    """choice (issue 14, needs slope_states): False = the loop-closure and re-finding offset
+    rows are c0-only (the landmark's slope state left out of them); True = the offset row
+    takes its slope entry dv/db_1 = u - xi_ref and a second row compares the directions of
+    the two curves at u (y = p'_fit(u) - p'_lm(u), d/d theta = -(+-(1 + p'^2)), 1 on the
+    landmark's b_1, R = the fit's slope variance), tested jointly (2 dof, at the
+    probability of the 1-dof gate); the coincidence row takes both slopes' entries too."""
 
     scan_alignment: str = "off"
     """choice (issue 14): ``off`` (the paper); ``map``: before the update, the step's beams
@@ -327,11 +342,14 @@ def validate(cfg: SlamConfig, source: str = "") -> None:
     for name in ("remove_contradicted", "verify_received", "exchange_confirmed_only",
                  "corner_ends", "odometry_calibration", "calibration_consider",
                  "reject_behind_confirmed", "slope_uncertainty_correlated",
-                 "merge_keeps_axis", "merge_requires_compatibility", "slope_states"):
+                 "merge_keeps_axis", "merge_requires_compatibility", "slope_states",
+                 "loop_slope_rows", "loop_merge_extends"):
         _check(isinstance(getattr(cfg, name), bool), name,
                f"expected true or false, got {getattr(cfg, name)!r}", source)
     _check(not cfg.calibration_consider or cfg.odometry_calibration, "calibration_consider",
            "needs odometry_calibration = true (the states it considers)", source)
+    _check(not cfg.loop_slope_rows or cfg.slope_states, "loop_slope_rows",
+           "needs slope_states = true (the slope states its rows are on)", source)
     _check(1 <= cfg.degree <= 5, "degree", f"must be 1..5, got {cfg.degree}", source)
     _check(cfg.eps_cluster > cfg.degree, "eps_cluster", "must exceed the polynomial degree",
            source)

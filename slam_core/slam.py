@@ -41,6 +41,8 @@ from slam_core.polynomial import (
 )
 
 SYMMETRIZE_EVERY = 10
+#: floor of a slope row's variance (a fit without a slope estimate)
+MIN_SLOPE_VAR = 1e-6
 #: steps between the checks for landmarks extracted through a wall (reject_behind_confirmed)
 OCCLUSION_CHECK_EVERY = 10
 
@@ -89,6 +91,44 @@ class StepReport:
     predict_s: float = 0.0
     update_s: float = 0.0
     extraction_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class OffsetRows:
+    """A new curve's offset from a landmark and the difference of their directions, as two
+    EKF rows on the pose and that landmark's c0 and slope (``loop_slope_rows``)."""
+
+    y: np.ndarray
+    """(2,) innovations: value and slope of the fit minus the landmark's, at u."""
+    H_pose: np.ndarray
+    """(2, 3)."""
+    H_c0: np.ndarray
+    """(2,)."""
+    H_slope: np.ndarray
+    """(2,)."""
+    R: np.ndarray
+    """(2, 2) the rows' noise covariance (the fit's value and slope at u)."""
+    G: np.ndarray
+    """(3,) d v_fit(u) / d pose."""
+    G_b: np.ndarray
+    """(3,) d p'_fit(u) / d pose."""
+
+
+def two_dof_gate(gate_chi2: float) -> float:
+    """The 2-dof chi^2 quantile at the probability of the 1-dof gate ``gate_chi2``
+    (9 -> 11.83): P(chi^2_1 <= g) = erf(sqrt(g / 2)), and chi^2_2's quantile is -2 ln(1 - p)."""
+    return -2.0 * math.log(math.erfc(math.sqrt(gate_chi2 / 2.0)))
+
+
+def taylor_shift(coefficients: np.ndarray, d: float) -> np.ndarray:
+    """Coefficients (highest degree first) of q(w) = p(w + d): the same curve about an
+    abscissa d further on."""
+    out = np.asarray(coefficients, float).copy()
+    n = len(out) - 1
+    for i in range(n):  # synthetic division (Horner) by (w - (-d)), repeated
+        for j in range(1, n - i + 1):
+            out[j] += d * out[j - 1]
+    return out
 
 
 def position_norm(P: np.ndarray) -> float:
@@ -881,6 +921,9 @@ class PolySlam:
                 moved = self._refind_update(target, fit, rep, gate)
                 if moved is None and cfg.merge_requires_compatibility:
                     return  # the offset failed its gate: not one boundary, and not new
+                if cfg.loop_merge_extends and moved is not None and moved is not fit:
+                    self._extend_domain(target, moved, rep)  # the update took its information
+                    return
                 fit = fit if moved is None else moved
             self._merge_into(target, fit, 1.0 / fit.c0_var, rep)
             return
@@ -945,6 +988,40 @@ class PolySlam:
         G = self._value_pose_jacobian(a, u, v_fit, float(polyder(fit.shape, u - fit.xi_ref)))
         return v_fit - v_lm, G, max(fit.c0_var, self._R), u
 
+    def _offset_rows(self, slot: int, fit: PolyFit) -> OffsetRows | None:
+        """``loop_slope_rows``: the offset row of :meth:`_offset_row` with its entry on the
+        landmark's slope state (v_slot(u) moves by (u - xi_ref) per unit of b_1) and a
+        second row on the curves' directions at u: y = p'_fit(u) - p'_slot(u), H = [-G_b,
+        0, 1] with G_b = d p'_fit(u) / d pose = (0, 0, +-(1 + p'^2)) (a heading error turns
+        the curve; curvature left out, as in :func:`slope_pose_jacobian`), 1 on b_1.
+        R: the fit's value and slope at u are c0_fit + b_1 w_f + ... and b_1 + ..., w_f =
+        u - xi_ref of the fit: with s² its slope variance, var = (the offset row's R + w_f² s²,
+        s²), covariance w_f s² (its c0 and slope errors taken as uncorrelated, as in
+        PolyEKF.add_landmark).  None on another variate axis."""
+        row = self._offset_row(slot, fit)
+        if row is None:
+            return None
+        y, G, R, u = row
+        lm = self.landmarks
+        w = u - float(lm.xi_ref[slot])
+        p_fit = float(polyder(fit.shape, u - fit.xi_ref))
+        p_lm = float(polyder(lm.shape[slot], w))
+        G_b = slope_pose_jacobian(fit.axis, p_fit)
+        w_fit, s2 = u - fit.xi_ref, max(fit.slope_var, MIN_SLOPE_VAR)
+        noise = np.array([[R + w_fit * w_fit * s2, w_fit * s2], [w_fit * s2, s2]])
+        return OffsetRows(y=np.array([y, p_fit - p_lm]), H_pose=-np.vstack([G, G_b]),
+                          H_c0=np.array([1.0, 0.0]), H_slope=np.array([w, 1.0]), R=noise,
+                          G=G, G_b=G_b)
+
+    def _offset_d2(self, slot: int, rows: OffsetRows) -> float:
+        """y^T S^-1 y of :meth:`_offset_rows` on landmark ``slot`` (S = H P H^T + R over
+        the pose, c0 and slope entries of the rows)."""
+        q = int(self.ekf.index(slot))
+        idx = np.array([0, 1, 2, q, q + 1])
+        H = np.column_stack([rows.H_pose, rows.H_c0, rows.H_slope])
+        S = H @ self.ekf.P[np.ix_(idx, idx)] @ H.T + rows.R
+        return float(rows.y @ np.linalg.solve(S, rows.y))
+
     def _refind_candidate(self, fit: PolyFit) -> int | None:
         """Re-association after a long absence (``refind_gate_chi2 > 0``): the landmark a
         freshly extracted curve is statistically compatible with, searched as far as the
@@ -972,6 +1049,8 @@ class PolySlam:
             & (box[:, 1] <= pts[:, 1].max() + reach) & (box[:, 3] >= pts[:, 1].min() - reach))
         max_angle = 3.0 * math.sqrt(var_theta) + math.radians(cfg.refind_max_angle_deg)
         best, best_d2 = None, cfg.refind_gate_chi2
+        if cfg.loop_slope_rows:
+            best_d2 = two_dof_gate(cfg.refind_gate_chi2)
         for slot in near.tolist():
             lo = max(fit.domain[0], lm.domain[slot, 0])
             hi = min(fit.domain[1], lm.domain[slot, 1])
@@ -985,9 +1064,14 @@ class PolySlam:
                 float(polyder(lm.shape[slot], u - lm.xi_ref[slot])))
             if abs(turn) > max_angle:
                 continue
-            q = self.ekf.index(slot)
-            S = float(G @ P[:3, :3] @ G) - 2.0 * float(G @ P[:3, q]) + float(P[q, q]) + R
-            d2 = y * y / S
+            if cfg.loop_slope_rows:
+                rows = self._offset_rows(slot, fit)
+                assert rows is not None  # same axis, checked above
+                d2 = self._offset_d2(slot, rows)
+            else:
+                q = self.ekf.index(slot)
+                S = float(G @ P[:3, :3] @ G) - 2.0 * float(G @ P[:3, q]) + float(P[q, q]) + R
+                d2 = y * y / S
             if d2 < best_d2:
                 best, best_d2 = slot, d2
         return best
@@ -1002,6 +1086,8 @@ class PolySlam:
         itself when the curves have different variate axes (no offset row), or None when
         the row failed the gate."""
         ekf = self.ekf
+        if self.config.loop_slope_rows:
+            return self._refind_update_with_slope(slot, fit, rep, gate_chi2)
         row = self._offset_row(slot, fit)
         if row is None:
             return fit
@@ -1015,6 +1101,52 @@ class PolySlam:
         rep.updates += 1
         moved = ekf.pose - before
         return replace(fit, c0=fit.c0 + float(G @ moved))
+
+    def _refind_update_with_slope(self, slot: int, fit: PolyFit, rep: StepReport,
+                                  gate_chi2: float) -> PolyFit | None:
+        """:meth:`_refind_update` with the rows of :meth:`_offset_rows`: both rows pass the
+        2-dof gate of ``gate_chi2``'s probability together or neither is applied; the fit
+        returned is moved and turned with the pose correction."""
+        ekf = self.ekf
+        rows = self._offset_rows(slot, fit)
+        if rows is None:
+            return fit
+        if self._offset_d2(slot, rows) > two_dof_gate(gate_chi2):
+            return None
+        before = ekf.pose.copy()
+        ekf.update(rows.y, rows.H_pose, rows.H_c0, np.full(2, slot), rows.R,
+                   H_slope=rows.H_slope)
+        self.sync_slopes()
+        rep.updates += 2
+        moved = ekf.pose - before
+        shape = fit.shape.copy()
+        shape[-1] += float(rows.G_b @ moved)
+        return replace(fit, c0=fit.c0 + float(rows.G @ moved), shape=shape)
+
+    def _extend_domain(self, slot: int, fit: PolyFit, rep: StepReport) -> None:
+        """``loop_merge_extends``: landmark ``slot``'s domain grows over ``fit``'s (which an
+        applied loop-closure update has just used); its curve stays the estimated one,
+        re-expressed at the middle of the new domain: with d the shift of xi_ref,
+        c0' = p(d) and b_1' = p'(d) are c0 + b_1 d + const and b_1 + const, so x and P take
+        the linear map [[1, d], [0, 1]] on (c0, b_1) (c0 alone: a constant shift)."""
+        lm, ekf = self.landmarks, self.ekf
+        lo = min(float(lm.domain[slot, 0]), fit.domain[0])
+        hi = max(float(lm.domain[slot, 1]), fit.domain[1])
+        d = 0.5 * (lo + hi) - float(lm.xi_ref[slot])
+        q = int(ekf.index(slot))
+        shifted = taylor_shift(np.append(lm.shape[slot], ekf.c0[slot]), d)
+        if ekf.per_landmark == 2:
+            T = np.array([[1.0, d], [0.0, 1.0]])
+            P = ekf.P
+            P[q: q + 2, :] = T @ P[q: q + 2, :]
+            P[:, q: q + 2] = P[:, q: q + 2] @ T.T
+        ekf.x[q] = shifted[-1]
+        if ekf.per_landmark == 2:
+            ekf.x[q + 1] = shifted[-2]
+        lm.set(slot, int(lm.axis[slot]), 0.5 * (lo + hi), shifted[:-1], (lo, hi))
+        lm.revision[slot] += 1
+        self._pending_merges.append(int(lm.ids[slot]))  # it may now overlap a neighbour
+        rep.merged += 1
 
     def _value_pose_jacobian(self, axis: int, u: float, v: float, slope: float) -> np.ndarray:
         """d v / d pose of the curve point (u, v) seen from the current pose (rigidly
@@ -1190,7 +1322,13 @@ class PolySlam:
         P = ekf.P
         k, d = self.ekf.index(keep), self.ekf.index(drop)
         PHt = P[:, d] - P[:, k]
-        S = float(PHt[d] - PHt[k]) + 2.0 * cfg.shape_noise_std_m ** 2
+        if cfg.loop_slope_rows:  # v(u) moves by (u - xi_ref) per unit of each one's b_1
+            w_k, w_d = u - float(lm.xi_ref[keep]), u - float(lm.xi_ref[drop])
+            PHt += w_d * P[:, d + 1] - w_k * P[:, k + 1]
+            S = (float(PHt[d] - PHt[k] + w_d * PHt[d + 1] - w_k * PHt[k + 1])
+                 + 2.0 * cfg.shape_noise_std_m ** 2)
+        else:
+            S = float(PHt[d] - PHt[k]) + 2.0 * cfg.shape_noise_std_m ** 2
         innovation = v_keep - v_drop
         if innovation * innovation > cfg.coincidence_gate_chi2 * S:
             return False

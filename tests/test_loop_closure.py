@@ -10,7 +10,7 @@ import pytest
 
 from slam_core import metrics
 from slam_core.config import SlamConfig
-from slam_core.polynomial import fit_polynomial
+from slam_core.polynomial import fit_polynomial, polyval, slope_pose_jacobian
 from slam_core.slam import PolySlam, StepReport
 
 
@@ -177,3 +177,234 @@ def test_two_landmarks_of_one_boundary_merge_and_correct_the_pose() -> None:
     assert err_closed.max() < 0.06 and err_closed.mean() < err_paper.mean() / 4
     # the merged wall stays where the old, well-known one was
     assert all(abs(s.ekf.x[3] - 2.0) < 0.03 for s, _ in closed)
+
+
+# ---------------------------------------------------------------------- slope rows
+def _rotation(theta: float) -> np.ndarray:
+    c, s = math.cos(theta), math.sin(theta)
+    return np.array([[c, -s], [s, c]])
+
+
+def _return_with_heading_error(slope_rows: bool, seed: int, axis: int,
+                               heading_std_deg: float = 5.0) -> tuple[PolySlam, float, float]:
+    """Slope states: a wall mapped long ago (x2 = 2, or x1 = 2 for ``axis`` 1) and a robot
+    back beside it with a heading error drawn from its own covariance (``heading_std_deg``;
+    5 cm per axis in position); it extracts the wall again from 12 noisy ranges placed from
+    where it believes it is, so the new curve is turned by its heading error.  Returns the
+    filter, its heading error before and after the new curve went in."""
+    rng = np.random.default_rng([seed, axis])
+    std = (0.05, 0.05, math.radians(heading_std_deg))
+    slam = PolySlam(SlamConfig(slope_states=True, loop_slope_rows=slope_rows,
+                               refind_gate_chi2=9.0, loop_closure_gate_chi2=9.0,
+                               initial_pose_std=std))
+    swap = (lambda p: p) if axis == 0 else (lambda p: p[..., ::-1])
+    slam.insert_line(swap(np.array([0.0, 2.0])), swap(np.array([6.0, 2.0])), c0_var=1e-6)
+    true_xy = swap(np.array([2.5, 1.4]))
+    true_theta = math.pi / 2 if axis == 0 else 0.0  # the sensor looks at the wall
+    err = rng.normal(0.0, std)
+    slam.ekf.pose[:] = (*(true_xy + err[:2]), true_theta + err[2])
+    u = np.linspace(1.5, 3.5, 12)
+    wall = swap(np.stack([u, np.full(12, 2.0)], 1))
+    wall[:, 1 - axis] += rng.normal(0.0, 0.02, 12)
+    in_robot = (wall - true_xy) @ _rotation(true_theta)  # rows: R(-theta) (w - t)
+    seen = true_xy + err[:2] + in_robot @ _rotation(true_theta + err[2]).T
+    fit = fit_polynomial(seen, np.ones(12), 3, axis=axis, noise_std_m=0.02)
+    slam._insert(fit, StepReport(step=0))
+    after = math.remainder(float(slam.ekf.pose[2]) - true_theta, 2.0 * math.pi)
+    return slam, float(err[2]), after
+
+
+@pytest.mark.parametrize("axis", [0, 1])
+def test_refinding_a_wall_with_its_direction_corrects_the_heading(axis: int) -> None:
+    """With the direction row the robot's heading error (5 deg std) falls to about the new
+    curve's slope error and the stated variance covers what is left; the c0-only row
+    leaves it (at u below the robot it has no lever on the heading).  Both merge the new
+    curve into the old wall."""
+    with_rows = [_return_with_heading_error(True, s, axis) for s in range(20)]
+    c0_only = [_return_with_heading_error(False, s, axis) for s in range(20)]
+    before = np.array([abs(b) for _, b, _ in with_rows])
+    after = np.array([abs(a) for _, _, a in with_rows])
+    after_c0 = np.array([abs(a) for _, _, a in c0_only])
+    assert all(s.landmarks.count == 1 for s, _, _ in with_rows + c0_only)
+    assert before.mean() > math.radians(2.5)
+    assert after.mean() < 0.3 * before.mean()
+    assert after_c0.mean() > 0.8 * before.mean()
+    nees = np.array([a * a / s.ekf.P[2, 2] for s, _, a in with_rows])
+    assert nees.mean() < 2.5  # chi^2, 1 dof: mean 1; a wrong sign or scale lands far off
+    # the old, well-known wall stays where it was, straight
+    assert all(abs(s.ekf.slope[0]) < 0.01 for s, _, _ in with_rows)
+
+
+def test_the_direction_row_rejects_a_wall_turned_beyond_the_heading_covariance() -> None:
+    """A robot sure of its heading (0.2 deg) extracts a wall 15 deg off its old estimate
+    (the slope row alone is then 75 sigma off): the rows fail their joint gate and do not
+    move the pose."""
+    slam = PolySlam(SlamConfig(slope_states=True, loop_slope_rows=True, refind_gate_chi2=9.0,
+                               loop_closure_gate_chi2=9.0, merge_requires_compatibility=True,
+                               initial_pose_std=(0.05, 0.05, math.radians(0.2))))
+    slam.insert_line((0.0, 2.0), (6.0, 2.0), c0_var=1e-6)
+    slam.ekf.pose[:] = (2.5, 1.4, math.pi / 2)
+    u = np.linspace(1.5, 3.5, 12)
+    turned = 2.0 + math.tan(math.radians(15.0)) * (u - 2.5)
+    fit = fit_polynomial(np.stack([u, turned], 1), np.ones(12), 3, noise_std_m=0.02)
+    before = slam.ekf.pose.copy()
+    slam._insert(fit, StepReport(step=0))
+    assert slam.ekf.pose.tolist() == before.tolist()
+
+
+def test_slope_rows_need_slope_states() -> None:
+    from slam_core.config import validate
+    from slam_core.errors import ConfigError
+    with pytest.raises(ConfigError, match="loop_slope_rows"):
+        validate(SlamConfig(loop_slope_rows=True))
+
+
+# ---------------------------------------------------------------------- domain extension
+def _wall_seen_from_a_pose(slam: PolySlam, x0: float, x1: float, rng: np.random.Generator
+                           ) -> int:
+    """Augment the state with the wall x2 = 2 between x0 and x1 fitted from 12 noisy points
+    seen from the current pose (c0 and slope correlated with it; never merged); returns its
+    slot."""
+    u = np.linspace(x0, x1, 12)
+    fit = fit_polynomial(np.stack([u, 2.0 + 0.1 * (u - x0) ** 2 + rng.normal(0.0, 0.02, 12)],
+                                  1), np.ones(12), 3, noise_std_m=0.02)
+    b1 = float(fit.shape[-1])
+    slot = slam.ekf.add_landmark(fit.c0, slam._c0_pose_jacobian(fit), max(fit.c0_var, 4e-4),
+                                 b1, slope_pose_jacobian(fit.axis, b1), fit.slope_var)
+    slam.landmarks.append(fit.axis, fit.xi_ref, fit.shape, fit.domain, 0)
+    return slot
+
+
+@pytest.mark.parametrize("slope_states", [False, True])
+def test_extending_a_landmark_keeps_its_curve_and_covariance(slope_states: bool) -> None:
+    """The re-expressed landmark is the same estimate: at every abscissa of its old domain
+    the curve, the variance of its value and its covariance with the pose are unchanged
+    (v(u) = c0 + b_1 (u - xi_ref) + const before and after), and the domain is the union."""
+    rng = np.random.default_rng(3)
+    slam = PolySlam(SlamConfig(slope_states=slope_states,
+                               initial_pose_std=(0.1, 0.1, math.radians(3.0))))
+    slam.ekf.pose[:] = (1.0, 1.4, math.pi / 2)
+    slot = _wall_seen_from_a_pose(slam, 0.0, 2.0, rng)
+    lm, ekf = slam.landmarks, slam.ekf
+    q = int(ekf.index(slot))
+    u = np.linspace(0.0, 2.0, 7)
+
+    def curve_and_moments() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        w = u - lm.xi_ref[slot]
+        v = polyval(lm.shape[slot], ekf.c0[slot], w)
+        H = np.zeros((len(u), ekf.dim))
+        H[:, q] = 1.0
+        if slope_states:
+            H[:, q + 1] = w
+        return v, np.diag(H @ ekf.P @ H.T), H @ ekf.P[:, :3]
+
+    before = curve_and_moments()
+    new = fit_polynomial(np.stack([np.linspace(1.8, 3.1, 12), np.full(12, 2.3)], 1),
+                         np.ones(12), 3, noise_std_m=0.02)
+    slam._extend_domain(slot, new, StepReport(step=0))
+    after = curve_and_moments()
+    assert lm.domain[slot].tolist() == [0.0, 3.1]
+    assert abs(lm.xi_ref[slot] - 1.55) < 1e-12
+    for b, a in zip(before, after, strict=True):
+        assert np.allclose(b, a, rtol=1e-9, atol=1e-12)
+    assert np.allclose(ekf.P, ekf.P.T) and np.linalg.eigvalsh(ekf.P).min() > -1e-12
+
+
+def test_a_continued_wall_keeps_its_estimated_direction_with_domain_extension() -> None:
+    """A wall seen from a pose with a heading error, then its continuation from a pose
+    whose heading drifted 4 deg further: the continuation merge with the paper's refit turns
+    the wall towards the drifted piece; extending the domain after the loop-closure update
+    keeps the wall one straight estimate and moves the robot instead."""
+    def run(extend: bool, seed: int) -> tuple[float, float]:
+        rng = np.random.default_rng(seed)
+        slam = PolySlam(SlamConfig(slope_states=True, loop_slope_rows=True,
+                                   loop_closure_gate_chi2=9.0, merge_gap_m=1.0,
+                                   merge_continuation_tol_m=0.06, degree=1,
+                                   loop_merge_extends=extend,
+                                   initial_pose_std=(0.02, 0.02, math.radians(0.5))))
+        slam.ekf.pose[:] = (1.0, 1.4, math.pi / 2)
+        u = np.linspace(0.0, 2.0, 12)
+        first = fit_polynomial(np.stack([u, 2.0 + rng.normal(0.0, 0.02, 12)], 1),
+                               np.ones(12), 1, noise_std_m=0.02)
+        slam._insert(first, StepReport(step=0))
+        # drive on 1.5 m; the heading drifts by 4 deg that the odometry model thinks is 2 sigma
+        drift = math.radians(4.0)
+        slam.ekf.P[2, 2] += (0.5 * drift) ** 2
+        slam.ekf.pose[:] = (2.5, 1.4, math.pi / 2 + drift)
+        u2 = np.linspace(2.2, 2.8, 8)
+        seen = 2.0 + math.tan(drift) * (u2 - 2.5) + rng.normal(0.0, 0.02, 8)  # turned piece
+        second = fit_polynomial(np.stack([u2, seen], 1), np.ones(8), 1, noise_std_m=0.02)
+        slam._insert(second, StepReport(step=1))
+        assert slam.landmarks.count == 1
+        return float(slam.ekf.slope[0]), float(slam.ekf.pose[2] - math.pi / 2)
+    paper = [run(False, s) for s in range(10)]
+    extended = [run(True, s) for s in range(10)]
+    # the refit bends the wall towards the drifted piece; the extension keeps it straight
+    assert np.mean([abs(b) for b, _ in paper]) > 2.0 * np.mean([abs(b) for b, _ in extended])
+    # and the update has pulled the heading back towards the wall's direction
+    assert np.mean([abs(h) for _, h in extended]) < 0.6 * math.radians(4.0)
+
+
+def _correlated_two_walls(rng: np.random.Generator) -> PolySlam:
+    """Slope states with loop_slope_rows: two overlapping walls near x2 = 2, made from
+    poses with errors (their c0s and slopes correlated with the pose and each other)."""
+    slam = PolySlam(SlamConfig(slope_states=True, loop_slope_rows=True,
+                               coincidence_gate_chi2=1e6,
+                               initial_pose_std=(0.1, 0.1, math.radians(3.0))))
+    slam.ekf.pose[:] = (1.0, 1.4, math.pi / 2)
+    _wall_seen_from_a_pose(slam, 0.0, 2.0, rng)
+    slam.ekf.predict(0.3, 0.32, 0.088, (0.01, 0.01), (0.01, 0.01, 0.01))
+    _wall_seen_from_a_pose(slam, 0.6, 2.6, rng)
+    return slam
+
+
+def test_the_coincidence_row_with_slopes_is_the_textbook_update() -> None:
+    """v_drop(u) - v_keep(u) = 0 with both slopes' entries: the same posterior as the dense
+    EKF with H = e_c0d + w_d e_b1d - e_c0k - w_k e_b1k."""
+    slam = _correlated_two_walls(np.random.default_rng(5))
+    lm, ekf = slam.landmarks, slam.ekf
+    x0, P0 = ekf.x.copy(), ekf.P.copy()
+    u = 0.5 * (max(lm.domain[0, 0], lm.domain[1, 0]) + min(lm.domain[0, 1], lm.domain[1, 1]))
+    v = [float(polyval(lm.shape[s], ekf.c0[s], u - lm.xi_ref[s])) for s in (0, 1)]
+    H = np.zeros(ekf.dim)
+    for s, sign in ((1, 1.0), (0, -1.0)):  # drop = 1, keep = 0
+        q = int(ekf.index(s))
+        H[q], H[q + 1] = sign, sign * (u - lm.xi_ref[s])
+    S = H @ P0 @ H + 2.0 * slam.config.shape_noise_std_m ** 2
+    K = P0 @ H / S
+    assert slam._coincidence_update(0, 1, StepReport(step=0))
+    assert np.allclose(ekf.x, x0 + K * (v[0] - v[1]), atol=1e-12)
+    assert np.allclose(ekf.P, P0 - np.outer(K, H @ P0), atol=1e-14)
+
+
+def test_the_offset_rows_are_the_derivatives_of_their_prediction() -> None:
+    """Finite differences: the fit moved rigidly with the pose (x, y, theta about the robot)
+    changes value and slope at u as H_pose says; the landmark's c0 and slope as its entries
+    say (a straight new curve: the slope row leaves out the curvature)."""
+    slam = _correlated_two_walls(np.random.default_rng(6))
+    lm = slam.landmarks
+    u_fit = np.linspace(1.2, 2.4, 12)
+    fit = fit_polynomial(np.stack([u_fit, 2.05 + 0.03 * (u_fit - 1.8)], 1), np.ones(12), 3,
+                         noise_std_m=0.02)
+    rows = slam._offset_rows(0, fit)
+    u = 0.5 * (max(fit.domain[0], lm.domain[0, 0]) + min(fit.domain[1], lm.domain[0, 1]))
+    pts = np.stack([u_fit, polyval(fit.shape, fit.c0, u_fit - fit.xi_ref)], 1)
+    robot = slam.ekf.pose[:2].copy()
+
+    def fit_seen(delta: np.ndarray) -> tuple[float, float]:
+        moved = robot + delta[:2] + (pts - robot) @ _rotation(delta[2]).T
+        f = fit_polynomial(moved, np.ones(12), 3, axis=0, noise_std_m=0.02)
+        w = u - f.xi_ref
+        return float(polyval(f.shape, f.c0, w)), float(np.polyval(np.polyder(
+            np.append(f.shape, f.c0)), w))
+
+    h = 1e-6
+    base = np.array(fit_seen(np.zeros(3)))
+    for i in range(3):
+        e = np.zeros(3)
+        e[i] = h
+        numeric = (np.array(fit_seen(e)) - base) / h
+        assert np.allclose(-rows.H_pose[:, i], numeric, atol=1e-4)
+    # the landmark's side: v_lm(u) = c0 + b_1 (u - xi_ref) + ..., p'_lm(u) = b_1 + ...
+    assert rows.H_c0.tolist() == [1.0, 0.0]
+    assert np.allclose(rows.H_slope, [u - lm.xi_ref[0], 1.0])
