@@ -131,8 +131,17 @@ makes it one point's echoes (the rest: a neighbouring sensor, an outlier)."""
 
 def _collapsed(points: np.ndarray, min_extent_m: float) -> bool:
     """Most of the points within ``min_extent_m`` of their median."""
-    d = np.hypot(*(points - np.median(points, axis=0)).T)
+    d = np.hypot(*(points - _median_point(points)).T)
     return np.count_nonzero(d < min_extent_m) >= POINT_SHARE * len(points)
+
+
+def _median_point(points: np.ndarray) -> np.ndarray:
+    """``np.median(points, axis=0)``, the same floats, without ``np.median``: it imports
+    numpy.ma (~1.2 MiB, and a compile of its sources where no bytecode is cached), which
+    the daemon otherwise never loads."""
+    n = len(points)
+    part = np.partition(points, [(n - 1) // 2, n // 2], axis=0)
+    return 0.5 * (part[(n - 1) // 2] + part[n // 2])
 
 
 def _curve_gap(fit: PolyFit, points: np.ndarray, samples: int = 21) -> float:

@@ -3,12 +3,14 @@
 perpendicular distance, or the distance to its end), not with the beam model under test."""
 
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 
 from slam_core.config import SlamConfig, config_from_mapping
-from slam_core.echo_placement import BeamSensor, place_at_echo
+from slam_core.echo_placement import BeamSensor, _median_point, place_at_echo
 from slam_core.errors import ConfigError
 from slam_core.polynomial import fit_polynomial
 
@@ -145,3 +147,34 @@ def test_the_filter_drops_point_reflectors_in_the_paper_arena():
                                                  echo_placement_iterations=iterations))
         dropped[iterations] = _count_point_reflectors(agent, 200)
     assert dropped[0] == 0 and dropped[3] > 0
+
+
+def test_the_median_point_is_numpys_median():
+    rng = np.random.default_rng(7)
+    for n in range(1, 40):
+        points = rng.normal(size=(n, 2)) * rng.uniform(0.01, 50.0)
+        np.testing.assert_array_equal(_median_point(points), np.median(points, axis=0))
+
+
+#: a run with placement on, in a fresh interpreter: the modules it adds to numpy's own
+PLACEMENT_PROBE = """
+import sys
+from dataclasses import replace
+from firmware_bridge.simulation import SimAgent
+from mock_hw.world import load_world
+agent = SimAgent(load_world("paper"), "r3", 0)
+agent.slam.config = replace(agent.slam.config, echo_placement_iterations=3)
+before = set(sys.modules)
+while not agent.done:
+    agent.step()
+print(agent.slam.landmarks.count, " ".join(sorted(set(sys.modules) - before)))
+"""
+
+
+def test_placement_loads_no_module_the_daemon_does_not_have():
+    # np.median imports numpy.ma (issue 16: ~1.2 MiB, ~10 MiB peak where its bytecode is
+    # not cached); the daemon with echo placement on must not grow by it
+    out = subprocess.run([sys.executable, "-c", PLACEMENT_PROBE], capture_output=True,
+                         text=True, timeout=120, check=True).stdout.split()
+    assert int(out[0]) > 0  # landmarks were made, i.e. clusters were placed
+    assert out[1:] == []

@@ -58,6 +58,13 @@ def turned(pose: np.ndarray, angle_rad: float) -> np.ndarray:
     return out
 
 
+def driven(pose: np.ndarray, distance_m: float, angle_rad: float) -> np.ndarray:
+    """``pose`` moved ``distance_m`` along its heading and turned by ``angle_rad``."""
+    out = turned(pose, angle_rad)
+    out[:2] += distance_m * np.array([math.cos(pose[2]), math.sin(pose[2])])
+    return out
+
+
 def fill(fr, hooks, slams, turn_rad: float = TURN) -> None:
     """Step at the detection (T0), then one after it (T0 + 1 s) having turned."""
     for r, hook in hooks.items():
@@ -102,8 +109,12 @@ def test_a_detection_between_steps_gets_the_interpolated_pose_and_its_uncertaint
     fr, wall, hooks, slams, net = team()
     r = fr.j
     hook, ekf = hooks[r], slams[r].ekf
-    hook.poses.add(T0 - 0.5, turned(ekf.pose, -TURN / 2), ekf.pose_cov)
-    hook.poses.add(T0 + 0.5, turned(ekf.pose, TURN / 2), ekf.pose_cov)
+    # 5 cm driven while turning 10 degrees: an arc, whose offset from the chord the
+    # interpolation cannot know (a turn on the spot alone would add nothing)
+    hook.poses.add(T0 - 0.5, driven(ekf.pose, -0.025, -TURN / 2), ekf.pose_cov)
+    hook.poses.add(T0 + 0.5, driven(ekf.pose, 0.025, TURN / 2), ekf.pose_cov)
+    interp_cov = hook.poses.at(T0).interp_cov
+    assert np.trace(interp_cov) > 1e-7
     hook.local_detection(fr.detections(T0)[r])
     hook.service(slams[r], 0.0)
     hello = next(p for p in net.puts() if "/hello/" in p.key)
@@ -111,9 +122,8 @@ def test_a_detection_between_steps_gets_the_interpolated_pose_and_its_uncertaint
     assert isinstance(msg, wire.Hello) and msg.time_s == T0
     assert np.allclose(msg.pose, ekf.pose, atol=1e-6)  # half-way: the true one
     cov = msg.pose_cov_matrix()
-    # the stated uncertainty is larger than the filter's by the interpolation's
-    assert cov[2, 2] > ekf.pose_cov[2, 2] * (1 + 1e-6) or cov[0, 0] > ekf.pose_cov[0, 0]
-    assert np.all(np.linalg.eigvalsh(cov - ekf.pose_cov) > -1e-9)
+    # the stated uncertainty is the filter's plus the interpolation's
+    np.testing.assert_allclose(cov, ekf.pose_cov + interp_cov, rtol=1e-5, atol=1e-12)
 
 
 def test_detections_too_old_from_the_future_or_in_a_gap_are_refused_and_counted():
