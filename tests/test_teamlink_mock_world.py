@@ -156,3 +156,31 @@ def test_a_world_snapshot_reads_every_robot_at_one_instant(tmp_path: Path):
     seen = {(j, l): det for j, l, det in snap.detections}
     assert set(seen) == {("r1", "r2"), ("r2", "r1")}
     assert abs(seen[("r1", "r2")].range_m - (1.8 - r1_x)) < 0.1
+
+
+@pytest.mark.parametrize("alive", [{"r2", "r3"}, {"r1", "r2", "r3"}])
+def test_a_simulated_start_names_the_robots_without_a_daemon(monkeypatch, caplog, alive):
+    """`mock-world --sim-clock` holds every robot at time 0 until each one's daemon is on
+    the team link; while one is missing it says which (it used to wait in silence)."""
+    from types import SimpleNamespace
+
+    from firmware_bridge.commands import mock_world
+
+    monkeypatch.setattr(mock_world, "_WAIT_NOTICE_S", 0.0)  # a notice at every look
+
+    class Stop(threading.Event):
+        def wait(self, timeout: float | None = None) -> bool:
+            self.set()  # the first wait ends the serving
+            return True
+
+    link = SimpleNamespace(alive_peers=lambda: set(alive))
+    world = SimpleNamespace(clocks=dict.fromkeys(("r1", "r2", "r3")),
+                            new_detections=lambda: [], release=lambda *_: 0.0)
+    with caplog.at_level("WARNING", logger=mock_world.__name__):
+        mock_world._serve_simulated_time(world, link, publisher=None, stop=Stop())
+    notices = [r.getMessage() for r in caplog.records if "waiting" in r.getMessage()]
+    if alive == {"r1", "r2", "r3"}:
+        assert notices == []
+    else:
+        (notice,) = notices
+        assert "for the daemon of r1:" in notice and "all are held at time 0" in notice

@@ -28,6 +28,8 @@ log = logging.getLogger(__name__)
 
 #: Wall-clock period of the simulated-time loop (detections, clock limits), s.
 _SIM_TICK_S = 0.002
+#: Wall time between two reminders of the robots a start still waits for, s.
+_WAIT_NOTICE_S = 10.0
 
 DESCRIPTION = """\
 Run one simulated world with all of its robots.  Each robot is an emulated Khepera III on
@@ -234,16 +236,38 @@ class _Publisher:
         self.by_pair[f"{robot}>{peer}"] = self.by_pair.get(f"{robot}>{peer}", 0) + 1
 
 
+class _WaitNotice:
+    """A warning every ``_WAIT_NOTICE_S`` of wall time naming the robots a start still
+    waits for (a robot without a daemon would otherwise hold the others silently)."""
+
+    def __init__(self, what: str, why: str) -> None:
+        self.what, self.why = what, why
+        self._start_s = time.monotonic()
+        self._due_s = self._start_s + _WAIT_NOTICE_S
+
+    def check(self, missing: set[str]) -> None:
+        now = time.monotonic()
+        if now >= self._due_s:
+            log.warning("mock-world: waiting %.0f s for the %s%s of %s: %s", now - self._start_s,
+                        self.what, "s" if len(missing) > 1 else "", ", ".join(sorted(missing)),
+                        self.why)
+            self._due_s = now + _WAIT_NOTICE_S
+
+
 def _serve_wall_clock(sim: MultiRobotWorld, servers: dict[str, PtyServer],
                       powered: threading.Event, link: TeamLink, publisher: _Publisher,
                       stop: threading.Event, period_s: float) -> None:
     """The robots on the wall clock: detections of the poses every ``period_s``."""
+    notice = _WaitNotice("host", "all stay switched off until each one has written to "
+                                 "its robot and is on the team link")
     while not powered.is_set() and not stop.is_set():
-        if all(server.unpowered_bytes for server in servers.values()) \
-                and set(servers) <= link.alive_peers():
+        missing = {rid for rid, server in servers.items() if not server.unpowered_bytes}
+        missing |= set(servers) - link.alive_peers()
+        if not missing:
             powered.set()  # every robot's host is trying: all on at this instant
             log.info("mock-world: every robot's host is there; all switched on")
         else:
+            notice.check(missing)
             stop.wait(0.005)
     next_check = time.monotonic()
     while not stop.is_set():
@@ -262,7 +286,10 @@ def _serve_simulated_time(sim: LockstepWorld, link: TeamLink, publisher: _Publis
     """The robots on their own clocks: held at 0 until every robot's daemon is on the team
     link, then released period by period (:meth:`LockstepWorld.release`), each detection
     published before any clock may pass its instant."""
-    while not set(sim.clocks) <= link.alive_peers() and not stop.is_set():
+    notice = _WaitNotice("daemon", "every robot of the world needs its `polyslam run "
+                                   "--sim-clock` on the team link; all are held at time 0")
+    while (missing := set(sim.clocks) - link.alive_peers()) and not stop.is_set():
+        notice.check(missing)
         stop.wait(0.005)
     log.info("mock-world: every robot's daemon is on the team link; simulated time runs")
     last = time.monotonic()
