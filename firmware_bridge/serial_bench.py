@@ -134,6 +134,9 @@ def format_serial_bench(result: dict[str, Any]) -> str:
         lines.append(f"{name:<12} {rt['median_ms']:>12.3f} / {rt['p99_ms']:<7.3f} "
                      f"{link['commands_per_s']:>11.0f} "
                      f"{st['median_ms']:>14.3f} / {st['p99_ms']:<7.3f} {link['errors']:>7d}")
+    if "no pacing" in result["links"]:
+        lines.append("no pacing: the emulator sends each reply at once, but the driver still "
+                     "sleeps its nominal wire time (docs/khepera3-driver.md)")
     return "\n".join(lines)
 
 
