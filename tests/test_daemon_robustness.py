@@ -113,6 +113,10 @@ def test_a_bad_team_key_stops_the_wheels_and_exits_2(tmp_path, fresh_connections
     assert "world-readable" in capsys.readouterr().err
     os.chmod(key, 0o600)
     assert cli.main(["run", "--config", str(path), "--check"]) == 0
+    summary = capsys.readouterr().out  # ... and says what it found in [team]
+    assert f"team 't' (loopback), key {key} OK; listen [], connect []" in summary
+    assert cli.main(["run", "--config", str(robot_file(tmp_path)), "--check"]) == 0
+    assert "no [team]: the robot works alone" in capsys.readouterr().out
 
 
 def test_polyslam_stop_stops_the_robot_of_a_killed_daemon(tmp_path, fresh_connections, capsys):

@@ -147,4 +147,8 @@ def describe(cfg: DaemonConfig) -> str:
             f"  period {cfg.loop.period_s} s, ultrasound {list(cfg.sensors.ultrasound)}, "
             f"plan: {plan}\n"
             f"  IR stop below {cfg.safety.ir_stop_m} m; state in {cfg.state.dir} (snapshot every "
-            f"{cfg.state.snapshot_every} steps, step log {'on' if cfg.state.step_log else 'off'})")
+            f"{cfg.state.snapshot_every} steps, step log {'on' if cfg.state.step_log else 'off'})"
+            + ("\n  no [team]: the robot works alone" if cfg.team is None else
+               f"\n  team {cfg.team.team!r} ({cfg.team.backend}), key {cfg.team.key_file} OK; "
+               f"listen {list(cfg.team.listen)}, connect {list(cfg.team.connect)}, multicast "
+               f"scouting {'on' if cfg.team.multicast_scouting else 'off'}"))
