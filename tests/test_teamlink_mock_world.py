@@ -173,7 +173,7 @@ def test_a_simulated_start_names_the_robots_without_a_daemon(monkeypatch, caplog
             self.set()  # the first wait ends the serving
             return True
 
-    link = SimpleNamespace(alive_peers=lambda: set(alive))
+    link = SimpleNamespace(alive_peers=lambda: set(alive), config=SimpleNamespace(team="lab"))
     world = SimpleNamespace(clocks=dict.fromkeys(("r1", "r2", "r3")),
                             new_detections=lambda: [], release=lambda *_: 0.0)
     with caplog.at_level("WARNING", logger=mock_world.__name__):
@@ -183,4 +183,5 @@ def test_a_simulated_start_names_the_robots_without_a_daemon(monkeypatch, caplog
         assert notices == []
     else:
         (notice,) = notices
-        assert "for the daemon of r1:" in notice and "all are held at time 0" in notice
+        assert "for the daemon of r1:" in notice and "team link (team 'lab')" in notice
+        assert "all are held at time 0" in notice

@@ -259,7 +259,7 @@ def _serve_wall_clock(sim: MultiRobotWorld, servers: dict[str, PtyServer],
                       stop: threading.Event, period_s: float) -> None:
     """The robots on the wall clock: detections of the poses every ``period_s``."""
     notice = _WaitNotice("host", "all stay switched off until each one has written to "
-                                 "its robot and is on the team link")
+                                 f"its robot and is on the team link (team {link.config.team!r})")
     while not powered.is_set() and not stop.is_set():
         missing = {rid for rid, server in servers.items() if not server.unpowered_bytes}
         missing |= set(servers) - link.alive_peers()
@@ -287,7 +287,8 @@ def _serve_simulated_time(sim: LockstepWorld, link: TeamLink, publisher: _Publis
     link, then released period by period (:meth:`LockstepWorld.release`), each detection
     published before any clock may pass its instant."""
     notice = _WaitNotice("daemon", "every robot of the world needs its `polyslam run "
-                                   "--sim-clock` on the team link; all are held at time 0")
+                                   "--sim-clock` on the team link (team "
+                                   f"{link.config.team!r}); all are held at time 0")
     while (missing := set(sim.clocks) - link.alive_peers()) and not stop.is_set():
         notice.check(missing)
         stop.wait(0.005)
