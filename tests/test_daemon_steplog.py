@@ -81,3 +81,29 @@ def test_header_is_checked(tmp_path):
                                      "version": 2, "robot_id": "r1"}))
     with pytest.raises(StepLogError, match="format version 2"):
         read_log(newer)
+
+
+def test_a_replay_after_a_merge_says_why_it_differs(tmp_path, capsys):
+    """A robot that merged a teammate's map (an applied rendezvous event) cannot be replayed
+    past that step (the received messages are not logged): the replay lists the merge steps
+    and `replay log` says why the states differ, beside the mismatch (exit status 1)."""
+    from firmware_bridge import cli
+    from firmware_bridge.daemon.steplog import replay_log
+    from slam_core import snapshot
+    from slam_core.config import SlamConfig
+
+    path = tmp_path / "steps.log"
+    steps = [{"t": "step", "k": k, "enc": [10 * k, 10 * k], "us": [None] * 5} for k in (1, 2)]
+    _write(path, [{"t": "session", "session": 1, "resumed_step": None,
+                   "slam": snapshot.config_to_plain(SlamConfig())},
+                  {"t": "baseline", "counts": [0, 0], "mpc": 3.068e-5}, *steps,
+                  {"t": "event", "k": 2, "event": "rendezvous", "peer": "r3",
+                   "outcome": "aborted", "applied": False},
+                  {"t": "event", "k": 2, "event": "rendezvous", "peer": "r2",
+                   "outcome": "completed", "applied": True},
+                  {"t": "snapshot", "k": 2, "digest": "0" * 16}])
+    result = replay_log(path)
+    assert result.merged_steps == [2] and len(result.mismatches) == 1
+    assert cli.main(["replay", "log", str(path)]) == 1
+    err = capsys.readouterr().err
+    assert "merged a teammate's map at step(s) 2: a replay does not re-apply merges" in err

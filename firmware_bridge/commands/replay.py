@@ -176,6 +176,11 @@ def _replay_steplog(args: argparse.Namespace) -> int:
     print(f"snapshots checked: {result.snapshots_checked}, {verdict}", file=out)
     for line in result.mismatches[:10]:
         print(f"  {line}", file=sys.stderr)
+    if result.mismatches and result.merged_steps:
+        print(f"  the daemon merged a teammate's map at step(s) "
+              f"{', '.join(map(str, result.merged_steps))}: a replay does not re-apply merges "
+              f"(the received messages are not logged), so the states differ from there on",
+              file=sys.stderr)
     if live is not None:
         live.close(result.slam)
         if args.rerun.endswith(".rrd"):

@@ -222,6 +222,9 @@ class ReplayResult:
     snapshots_checked: int
     mismatches: list[str]
     """Snapshot records whose digest differs from the replayed state (empty: identical)."""
+    merged_steps: list[int]
+    """Steps at which the daemon merged a teammate's map (applied rendezvous ``event``
+    records): the replay does not re-apply them, so its state differs from there on."""
     digest: str
     """:func:`slam_core.snapshot.state_digest` of the final state."""
 
@@ -234,7 +237,8 @@ class ReplayResult:
         return {"robot_id": self.robot_id, "steps": self.steps,
                 "steps_replayed": self.steps_replayed, "sessions": self.sessions,
                 "torn_records": self.torn_records, "snapshots_checked": self.snapshots_checked,
-                "mismatches": self.mismatches, "digest": self.digest,
+                "mismatches": self.mismatches, "merged_steps": self.merged_steps,
+                "digest": self.digest,
                 "final_pose": {"x_m": float(pose[0]), "y_m": float(pose[1]),
                                "theta_rad": float(pose[2])},
                 "landmarks": self.slam.landmarks.count, "map": self.slam.export_map(),
@@ -277,6 +281,7 @@ def replay_log(path: str | Path,
     poses: list[np.ndarray] = []
     sessions = replayed = checked = 0
     mismatches: list[str] = []
+    merged_steps: list[int] = []
 
     def fail(lineno: int, problem: str) -> StepLogError:
         return StepLogError(f"{path}: line {lineno}: {problem}")
@@ -341,7 +346,10 @@ def replay_log(path: str | Path,
                                       f"{str(rec['digest'])[:12]}")
                 if int(rec["k"]) in resumed_steps:
                     kept[int(rec["k"])] = plain  # the latest one before the session
-            elif kind not in ("event", "end"):
+            elif kind == "event":
+                if rec.get("event") == "rendezvous" and rec.get("applied"):
+                    merged_steps.append(int(rec["k"]))
+            elif kind != "end":
                 raise fail(lineno, f"unknown record type {kind!r}")
         except (KeyError, TypeError, ValueError, IndexError) as err:
             if isinstance(err, StepLogError):
@@ -352,5 +360,5 @@ def replay_log(path: str | Path,
     return ReplayResult(robot_id=str(contents.header.get("robot_id")), slam=slam,
                         poses=np.array(poses), steps_replayed=replayed, sessions=sessions,
                         torn_records=len(contents.torn), snapshots_checked=checked,
-                        mismatches=mismatches,
+                        mismatches=mismatches, merged_steps=merged_steps,
                         digest=snapshot.state_digest(snapshot.slam_to_plain(slam)))
