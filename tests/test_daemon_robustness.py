@@ -416,3 +416,12 @@ def test_a_counter_reset_below_the_jump_threshold_after_an_outage_is_not_motion(
     assert daemon.counters.odometry_resets == 1
     assert np.hypot(*(poses[9][:2] - poses[8][:2])) < 0.02  # no 0.3 m jump backwards
     assert replay_log(daemon.store.steplog_path).mismatches == []
+
+
+def test_a_status_without_a_real_pid_is_not_alive():
+    """kill(0) and kill(-1) ask about process groups (kill(-1, 0) succeeds whenever any
+    process may be signalled): neither is a daemon's pid."""
+    from firmware_bridge.daemon.status import pid_alive
+
+    assert pid_alive(os.getpid())
+    assert not pid_alive(0) and not pid_alive(-1)

@@ -71,10 +71,25 @@ def read_status(path: str | Path) -> dict[str, Any]:
         raise StatusError(f"{path}: cannot read the status: {err}") from err
     if not isinstance(status, dict) or status.get("format") != FORMAT:
         raise StatusError(f"{path}: not a polyslam status file")
+    if status.get("version") != VERSION:
+        raise StatusError(f"{path}: status file version {status.get('version')!r}; this "
+                          f"polyslam reads version {VERSION}")
+    for key, kind in _REQUIRED.items():
+        value = status.get(key)
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise StatusError(f"{path}: not a polyslam status file: {key!r} "
+                              f"{'missing' if value is None else f'is {value!r}'}")
     return status
 
 
+_REQUIRED: dict[str, type | tuple[type, ...]] = {
+    "robot_id": str, "pid": int, "updated_unix": (int, float), "state": str}
+"""Keys every status file has (what ``polyslam status`` judges liveness by)."""
+
+
 def pid_alive(pid: int) -> bool:
+    if pid <= 0:  # kill(0 or -N, 0) asks about process groups, not a process
+        return False
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
