@@ -866,12 +866,15 @@ def run_carmen(args: argparse.Namespace) -> int:
 def write_outputs(out: Path, result: ReplayResult, reference: CloudReference) -> None:
     """PNG and map export per robot of one replay; a team PNG when there are several."""
     from firmware_bridge.cli_args import make_output_dir
+    from firmware_bridge.map_export import map_export
 
     make_output_dir(out)
     stem = Path(result.dataset).name.split(".")[0]
     for rid, run in result.runs.items():
         plot_replay(result, reference, out / f"{stem}_{rid}.png", robot_id=rid)
-        (out / f"{stem}_{rid}_map.json").write_text(json.dumps(run.map, indent=1) + "\n")
+        export = map_export(rid, run.map, result.settings.seed,
+                            frame=f"{rid} start frame R_{rid},0: its first pose in {stem}")
+        (out / f"{stem}_{rid}_map.json").write_text(json.dumps(export, indent=1) + "\n")
     if len(result.runs) > 1:
         plot_replay(result, reference, out / f"{stem}_team.png")
 

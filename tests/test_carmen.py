@@ -388,7 +388,12 @@ def test_run_carmen_writes_json_and_png(tmp_path, capsys):
         assert robot[key] is not None
     assert robot["scans"] == 20
     assert (out / "csail_excerpt_r1.png").stat().st_size > 10_000
-    assert json.loads((out / "csail_excerpt_r1_map.json").read_text())
+    export = json.loads((out / "csail_excerpt_r1_map.json").read_text())
+    # the map export of docs/map-export.md, as simulate writes it (it was a bare list)
+    assert export["robot"] == "r1" and export["seed"] == 0 and export["degree"] == 3
+    assert export["frame"].startswith("r1 start frame R_r1,0")
+    entry = export["polynomials"][0]
+    assert {"id", "axis", "xi_ref", "coefficients", "domain", "c0_variance"} <= set(entry)
 
 
 def test_run_carmen_bad_input(tmp_path, capsys):

@@ -351,6 +351,7 @@ def write_outputs(out: Path, world: World, runs: dict[str, RobotRun], suffix: st
     """A PNG per robot (``<robot><suffix>.png``) and, without a suffix, its map export; with
     ``team`` (the first seed's team run) the plots mark received polynomials, teammates and
     rendezvous, and ``team.png`` shows every robot's map side by side."""
+    from firmware_bridge.map_export import map_export
     from firmware_bridge.plots import plot_run, plot_team
 
     make_output_dir(out)
@@ -358,9 +359,7 @@ def write_outputs(out: Path, world: World, runs: dict[str, RobotRun], suffix: st
         plot_run(run, world, out / f"{rid}{suffix}.png", title=title, team=team)
         if suffix:
             continue
-        export = {"robot": rid, "frame": f"{rid} start frame R_{rid},0", "seed": run.seed,
-                  "degree": len(run.map[0]["coefficients"]) - 1 if run.map else None,
-                  "polynomials": run.map}
+        export = map_export(rid, run.map, run.seed)
         (out / f"{rid}_map.json").write_text(json.dumps(export, indent=2) + "\n")
     if team is not None and len(team.runs) > 1:
         plot_team(team, world, out / "team.png")
