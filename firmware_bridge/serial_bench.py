@@ -1,7 +1,10 @@
 """Serial-link benchmark: the driver against the emulated robot on a pseudo-terminal.
 
 The emulator runs in its own process (``polyslam mock-serial``), as a robot would, once
-with instant byte delivery and once paced at 115200 baud (10 bits per byte).  Measured:
+with instant byte delivery and once paced at 115200 baud (10 bits per byte).  The driver
+sleeps each reply's expected wire time at its configured line rate before reading it, so
+against the instant emulator it is configured at 4 Mbaud (a pty ignores the rate): that row
+is the driver's and the pty's own cost.  Measured:
 
 * round-trip latency of ``R`` (read encoders): median and 99th percentile;
 * commands per second of back-to-back ``R`` requests;
@@ -28,6 +31,8 @@ import numpy as np
 from drivers.khepera3 import Khepera3, LinkSettings
 
 _START_TIMEOUT_S = 30.0
+_UNPACED_BAUD = 4_000_000
+"""The driver's line rate against the unpaced emulator (a pty ignores it)."""
 
 
 def _percentiles_ms(samples_s: list[float]) -> dict[str, float]:
@@ -61,8 +66,8 @@ def _stop_server(proc: subprocess.Popen[str]) -> None:
         proc.communicate()
 
 
-def _measure(path: str, steps: int, warmup: int) -> dict[str, Any]:
-    with Khepera3(path, LinkSettings(timeout_s=0.5, retries=0)) as robot:
+def _measure(path: str, steps: int, warmup: int, baudrate: int) -> dict[str, Any]:
+    with Khepera3(path, LinkSettings(baudrate=baudrate, timeout_s=0.5, retries=0)) as robot:
         robot.configure_ultrasound(0b11111)
         for _ in range(warmup):
             robot.read_encoders()
@@ -109,10 +114,12 @@ def run_serial_bench(steps: int = 200, *, warmup: int = 20, robot: str = "r1", s
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
     links: dict[str, Any] = {}
-    for name, pace in (("no pacing", False), ("115200 baud", True)):
+    # unpaced, the driver is told a fast line: it sleeps each reply's expected wire time
+    # (drivers/khepera3.py) at its configured rate, which would hide the link's own cost
+    for name, pace, baud in (("no pacing", False, _UNPACED_BAUD), ("115200 baud", True, 115_200)):
         proc, path = _start_server(pace, robot, seed, world)
         try:
-            links[name] = _measure(path, steps, warmup)
+            links[name] = _measure(path, steps, warmup, baud)
         finally:
             _stop_server(proc)
     machine = {"machine": platform.machine(), "cpus": os.cpu_count(),

@@ -1,7 +1,12 @@
-"""`polyslam bench --core` runs end to end on a few steps (its figures are timings, so only
-their presence and the scene's shape are checked here: speed lives in the benchmark)."""
+"""The benchmarks run end to end on a few steps (their figures are timings, so only their
+presence and the scene's shape are checked here: speed lives in the benchmarks)."""
+
+import os
+
+import pytest
 
 from firmware_bridge.core_bench import SIZES, format_core_bench, run_core_bench
+from firmware_bridge.serial_bench import format_serial_bench, run_serial_bench
 
 
 def test_core_bench_runs_and_reports_every_size() -> None:
@@ -15,3 +20,12 @@ def test_core_bench_runs_and_reports_every_size() -> None:
     assert len(result["tracemalloc_samples_bytes"]) >= 2
     table = format_core_bench(result)
     assert all(f"{n:>9}" in table for n in SIZES)
+
+
+@pytest.mark.skipif(not hasattr(os, "openpty"), reason="needs pseudo-terminals")
+def test_serial_bench_runs_both_links_without_errors() -> None:
+    result = run_serial_bench(steps=5, warmup=1)
+    assert set(result["links"]) == {"no pacing", "115200 baud"}
+    for link in result["links"].values():
+        assert link["errors"] == 0 and link["round_trip"]["median_ms"] > 0.0
+    assert "115200 baud" in format_serial_bench(result)
