@@ -142,8 +142,9 @@ def format_serial_bench(result: dict[str, Any]) -> str:
                      f"{link['commands_per_s']:>11.0f} "
                      f"{st['median_ms']:>14.3f} / {st['p99_ms']:<7.3f} {link['errors']:>7d}")
     if "no pacing" in result["links"]:
-        lines.append("no pacing: the emulator sends each reply at once, but the driver still "
-                     "sleeps its nominal wire time (docs/khepera3-driver.md)")
+        lines.append("no pacing: the emulator sends each reply at once and the driver is set to "
+                     f"{_UNPACED_BAUD // 1_000_000} Mbaud (it sleeps each reply's nominal wire "
+                     "time at its line rate; docs/khepera3-driver.md)")
     return "\n".join(lines)
 
 

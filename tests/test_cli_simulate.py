@@ -80,8 +80,8 @@ def test_a_team_that_maps_nothing_reports_without_numpy_warnings(blind_pair_worl
 
 
 def test_the_serial_bench_says_what_its_unpaced_row_measures():
-    """The driver sleeps each reply's wire time whatever the far end does, so the "no
-    pacing" row is not an unpaced link: the table says so."""
+    """The driver sleeps each reply's wire time at its line rate whatever the far end does,
+    so the "no pacing" row sets it to a fast rate: the table says so."""
     from firmware_bridge.serial_bench import format_serial_bench
 
     figures = {"median_ms": 1.2, "p99_ms": 1.3, "max_ms": 1.4}
@@ -89,4 +89,4 @@ def test_the_serial_bench_says_what_its_unpaced_row_measures():
     text = format_serial_bench({"machine": {"machine": "x86_64", "cpus": 2, "python": "3.11",
                                             "system": "Linux"}, "steps": 200,
                                 "links": {"no pacing": link, "115200 baud": link}})
-    assert "the driver still sleeps its nominal wire time" in text.splitlines()[-1]
+    assert "the driver is set to 4 Mbaud" in text.splitlines()[-1]
