@@ -803,7 +803,8 @@ def settings_from_args(args: argparse.Namespace) -> ReplaySettings:
 
 
 def _read_overrides(path: Path | None) -> dict | None:
-    return None if path is None else read_slam_table(path)
+    fixed = {"sensor_poses": "the replay's sensors are the laser beams of --beams / --angles"}
+    return None if path is None else read_slam_table(path, fixed)
 
 
 def run_carmen(args: argparse.Namespace) -> int:

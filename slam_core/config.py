@@ -473,8 +473,9 @@ def config_from_mapping(table: dict[str, Any], source: str = "<config>",
     return cfg
 
 
-def read_slam_table(path: str | Path) -> dict[str, Any]:
-    """The raw ``[slam]`` table of a TOML file ({} when absent); ConfigError otherwise."""
+def read_slam_table(path: str | Path, fixed: dict[str, str] | None = None) -> dict[str, Any]:
+    """The raw ``[slam]`` table of a TOML file ({} when absent); ConfigError otherwise.
+    ``fixed``: keys the caller sets itself, each with where from (a ConfigError names it)."""
     path = Path(path)
     try:
         doc = tomllib.loads(path.read_text(encoding="utf-8"))
@@ -491,12 +492,16 @@ def read_slam_table(path: str | Path) -> dict[str, Any]:
     table = doc.get("slam", {})
     if not isinstance(table, dict):
         raise ConfigError(f"{path}: slam: expected a table")
+    for key, where in (fixed or {}).items():
+        if key in table:
+            raise ConfigError(f"{path}: slam.{key}: not settable here: {where}")
     return table
 
 
-def load_config(path: str | Path) -> SlamConfig:
-    """Read the ``[slam]`` table of a TOML file (a missing table means all defaults)."""
-    return config_from_mapping(read_slam_table(path), source=str(path))
+def load_config(path: str | Path, fixed: dict[str, str] | None = None) -> SlamConfig:
+    """Read the ``[slam]`` table of a TOML file (a missing table means all defaults);
+    ``fixed`` as in :func:`read_slam_table`."""
+    return config_from_mapping(read_slam_table(path, fixed), source=str(path))
 
 
 __all__ = ["SlamConfig", "config_from_mapping", "load_config", "read_slam_table", "validate"]

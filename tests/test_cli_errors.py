@@ -33,6 +33,7 @@ INPUTS = {
     "robot_bad_table.toml": (GOOD_ROBOT + "[slma]\nx = 1\n").encode(),
     "robot_bad_key.toml": GOOD_ROBOT.replace("[state]", "[state]\ndirectory = 'x'").encode(),
     "a_file": b"x\n",
+    "sensor_poses.toml": b"[slam]\nsensor_poses = [[0.0, 0.0, 0.0]]\n",
     "robot.toml": GOOD_ROBOT.encode(),
     "bad.clock": b"polyslam-clock-2" + b"\xff" * 8 + bytes(24),  # the magic, then a NaN
     "clocks/r1.clock": b"x\n",  # mock-world --sim-clock clocks: r1's is not a clock
@@ -58,6 +59,12 @@ CASES = [
     ("world-no-robots", ["simulate", "--world", "no_robots.toml"], "no [[robots]]"),
     ("config-misspelled-table", ["simulate", "--config", "slma.toml"], "slma: unknown table"),
     ("config-stray-key", ["simulate", "--config", "stray_key.toml"], "alpha: unknown"),
+    # the sensors are the simulated robot's or the replay's beams (it was an IndexError)
+    ("config-sensor-poses", ["simulate", "--config", "sensor_poses.toml"],
+     "sensor_poses.toml: slam.sensor_poses: not settable here: the simulated robots carry"),
+    ("carmen-config-sensor-poses", ["replay", "carmen", str(CSAIL), "--config",
+                                    "sensor_poses.toml"],
+     "slam.sensor_poses: not settable here: the replay's sensors are the laser beams"),
     ("run-config-missing", ["run", "--config", "nowhere.toml"], "nowhere.toml: cannot read"),
     ("run-config-unknown-table", ["run", "--config", "robot_bad_table.toml", "--check"],
      "slma"),

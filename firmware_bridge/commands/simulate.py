@@ -73,6 +73,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=run)
 
 
+SIMULATED_SENSORS = ("the simulated robots carry the Khepera III's five ultrasound sensors "
+                     "at their mounts (slam_core/khepera3.py)")
+
+
 def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
@@ -81,7 +85,8 @@ def run(args: argparse.Namespace) -> int:
     from slam_core.config import SlamConfig, load_config
 
     world = load_world(args.world)
-    config = load_config(args.config) if args.config else SlamConfig()
+    config = (load_config(args.config, fixed={"sensor_poses": SIMULATED_SENSORS})
+              if args.config else SlamConfig())
     args.robot = list(dict.fromkeys(args.robot)) if args.robot else None  # --robot r1 --robot r1
     robot_ids = args.robot or [r.robot_id for r in world.robots]
     if not robot_ids:
