@@ -578,6 +578,8 @@ def replay(log: CarmenLog, settings: ReplaySettings | None = None,
     beam_index = select_beams(scans[0], settings.beams_deg)
     sensor_angles = scans[0].angles_rad[beam_index]
     config = replay_config(settings, sensor_angles, overrides, override_source)
+    if settings.robots > 1:
+        wire.check_degree(config.degree, override_source)
     reference = reference or CloudReference.from_log(log)
     pieces = split_log(scans, settings.robots)
     ids = ["r1"] if settings.robots == 1 else [f"r{i + 1}" for i in range(settings.robots)]

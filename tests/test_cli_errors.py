@@ -34,6 +34,7 @@ INPUTS = {
     "robot_bad_key.toml": GOOD_ROBOT.replace("[state]", "[state]\ndirectory = 'x'").encode(),
     "a_file": b"x\n",
     "sensor_poses.toml": b"[slam]\nsensor_poses = [[0.0, 0.0, 0.0]]\n",
+    "degree5.toml": b"[slam]\ndegree = 5\neps_cluster = 12\n",
     "robot.toml": GOOD_ROBOT.encode(),
     "bad.clock": b"polyslam-clock-2" + b"\xff" * 8 + bytes(24),  # the magic, then a NaN
     "clocks/r1.clock": b"x\n",  # mock-world --sim-clock clocks: r1's is not a clock
@@ -62,6 +63,9 @@ CASES = [
     # the sensors are the simulated robot's or the replay's beams (it was an IndexError)
     ("config-sensor-poses", ["simulate", "--config", "sensor_poses.toml"],
      "sensor_poses.toml: slam.sensor_poses: not settable here: the simulated robots carry"),
+    # the team's wire carries degree <= 3 (a ValueError at the first rendezvous before)
+    ("config-degree-team", ["simulate", "--config", "degree5.toml"],
+     "degree5.toml: slam.degree: the team exchange carries polynomials of degree <= 3"),
     ("carmen-config-sensor-poses", ["replay", "carmen", str(CSAIL), "--config",
                                     "sensor_poses.toml"],
      "slam.sensor_poses: not settable here: the replay's sensors are the laser beams"),

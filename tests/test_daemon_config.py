@@ -105,6 +105,8 @@ BAD = [
      "robot.toml: motion.schedule_file: .*nope.toml: cannot read"),
     ('[motion]\nplan = "schedule"\nschedule_file = "paper"\nschedule_robot = "r9"\n', None,
      "robot.toml: motion.schedule_file: .*no robot 'r9'"),
+    ('[slam]\ndegree = 5\neps_cluster = 12\n[team]\nteam = "t"\nkey_file = "k"\n', None,
+     "robot.toml: slam.degree: the team exchange carries polynomials of degree <= 3"),
     ('[motion]\nschedule_file = "paper"\n', None,
      'robot.toml: motion.schedule_file: only used with plan = "schedule"'),
     ("[safety]\nir_stop_m = 0.6\n", None, "robot.toml: safety.ir_stop_m: must be <= 0.445"),

@@ -143,3 +143,28 @@ def test_a_received_piece_shorter_than_the_minimum_is_not_inserted(length_m, ins
                                      new_min_length_m=min_length_m)
         assert (report.created, report.short) == ((1, 0) if expect else (0, 1))
         assert slam_j.landmarks.count == report.created
+
+
+def test_a_team_of_linear_filters_exchanges_maps():
+    """[slam] degree = 1 (measured in session 7): the wire carries cubics, and a lower
+    degree travels with zero leading terms (it was a ValueError at the first rendezvous);
+    the paper arena's r2 and r3 meet, exchange and fuse."""
+    from firmware_bridge.team_simulation import TeamSimulation
+    from mock_hw.world import load_world
+    from slam_core.config import SlamConfig
+    from slam_core.team.exchange import PeerLedger, map_delta_entries
+
+    sim = TeamSimulation(load_world("paper-ideal"), 0, SlamConfig(degree=1))
+    team = sim.run()
+    assert team.counters["r2"].rendezvous == team.counters["r3"].rendezvous == 1
+    assert team.received_ids["r2"] and team.received_ids["r3"]
+    entries, _ = map_delta_entries(sim.agents["r3"].slam, PeerLedger())
+    assert entries and all(len(e.shape) == 3 and e.shape[:2] == (0.0, 0.0) for e in entries)
+
+
+def test_a_team_refuses_a_degree_the_wire_cannot_carry():
+    from slam_core.errors import ConfigError
+
+    wire.check_degree(3, "cfg.toml")
+    with pytest.raises(ConfigError, match=r"cfg.toml: slam.degree: .* degree <= 3 .*got 4"):
+        wire.check_degree(4, "cfg.toml")

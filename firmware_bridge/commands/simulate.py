@@ -96,6 +96,9 @@ def run(args: argparse.Namespace) -> int:
     seeds = range(args.seed, args.seed + args.runs)
     live = open_live_view(args, world)
     if not args.single_robot:
+        from slam_core.team.wire import check_degree
+
+        check_degree(config.degree, str(args.config))  # ConfigError -> exit status 2
         return run_team_mode(args, world, config, seeds, live)
     from firmware_bridge.simulation import run_single
 

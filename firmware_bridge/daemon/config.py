@@ -359,6 +359,12 @@ def config_from_document(doc: dict[str, Any], source: str = "<config>",
         if not isinstance(doc["team"], dict):
             raise DaemonConfigError(f"{source}: team: expected a table [team]")
         team_cfg = team_from_mapping(doc["team"], source, base_dir, robot_id=robot_id)
+        from slam_core.team.wire import check_degree
+
+        try:
+            check_degree(slam_cfg.degree, source)
+        except ConfigError as err:
+            raise DaemonConfigError(str(err)) from None
 
     return DaemonConfig(robot_id=robot_id, serial=serial_cfg, loop=loop_cfg, sensors=sensors_cfg,
                         motion=motion_cfg, safety=safety_cfg, state=state_cfg, slam=slam_cfg,

@@ -44,7 +44,7 @@ from slam_core.team.alignment import (
 from slam_core.team.fusion import NewCurve, Overlap, fuse, overlap_offset
 from slam_core.team.polyline import fit_polyline_stepwise, polynomial_to_polyline
 from slam_core.team.transform import FrameTransform
-from slam_core.team.wire import MAX_ORIGINS_PER_ENTRY, MapDelta, PolyEntry
+from slam_core.team.wire import DEGREE, MAX_ORIGINS_PER_ENTRY, MapDelta, PolyEntry
 
 REVISION_MODULUS = 1 << 16
 #: A refitted received piece shorter than this is not inserted (measured, 40 `paper-ideal`
@@ -67,8 +67,11 @@ def entry_for_slot(slam: PolySlam, slot: int) -> PolyEntry:
     lid = int(lm.ids[slot])
     # choice: past the wire's limit the smallest pairs travel (a deterministic subset)
     origin = tuple(sorted(slam.provenance.get(lid, ())))[:MAX_ORIGINS_PER_ENTRY]
+    # a lower degree travels with zero leading terms (docs/wire-format.md); a higher one is
+    # refused where the team is configured (wire.check_degree)
+    shape = (0.0,) * (DEGREE - len(fit.shape)) + tuple(float(b) for b in fit.shape)
     return PolyEntry(landmark_id=lid, axis=fit.axis, xi_ref=fit.xi_ref,
-                     shape=tuple(float(b) for b in fit.shape), c0=fit.c0,
+                     shape=shape, c0=fit.c0,
                      domain=fit.domain, c0_var=max(fit.c0_var, 0.0),
                      revision=int(lm.revision[slot]) % REVISION_MODULUS, origin=origin)
 

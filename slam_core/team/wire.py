@@ -35,7 +35,7 @@ from typing import TypeAlias
 
 import numpy as np
 
-from slam_core.errors import PolyslamError
+from slam_core.errors import ConfigError, PolyslamError
 from slam_core.robot_id import MAX_ID_BYTES, id_problem
 
 MAGIC = b"PS"
@@ -50,6 +50,13 @@ MAX_REMOVED = 1024
 MAX_APPLIED = MAX_ENTRIES + MAX_REMOVED
 #: Degree m of the polynomials carried by version 1 (lower degrees: zero leading terms).
 DEGREE = 3
+
+
+def check_degree(degree: int, source: str) -> None:
+    """A team's filters must fit the wire: ``[slam] degree`` at most :data:`DEGREE`."""
+    if degree > DEGREE:
+        raise ConfigError(f"{source}: slam.degree: the team exchange carries polynomials of "
+                          f"degree <= {DEGREE} (docs/wire-format.md), got {degree}")
 #: Provenance (version 2): at most this many (robot id, landmark id) origins per entry,
 #: distinct origin robots per MapDelta, and origin links per MapDelta.
 MAX_ORIGINS_PER_ENTRY = 32
