@@ -314,10 +314,19 @@ def load_world(name_or_path: str | Path | None = None) -> World:
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as err:
-        raise WorldError(f"{path}: cannot read world file: {err.strerror or err}") from err
+        hint = ""
+        if isinstance(err, FileNotFoundError) and not path.suffix:  # a mistyped name?
+            hint = f" (packaged worlds: {', '.join(packaged_worlds())})"
+        raise WorldError(f"{path}: cannot read world file: {err.strerror or err}{hint}") from err
     except UnicodeDecodeError:
         raise WorldError(f"{path}: not a TOML text file (not UTF-8)") from None
     return parse_world(text, source=str(path))
+
+
+def packaged_worlds() -> list[str]:
+    """Names of the worlds shipped in mock_hw/worlds (``--world NAME``)."""
+    return sorted(p.name.removesuffix(".toml") for p in resources.files("mock_hw")
+                  .joinpath("worlds").iterdir() if p.name.endswith(".toml"))
 
 
 def parse_world(text: str, source: str = "<string>") -> World:

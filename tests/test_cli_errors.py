@@ -57,6 +57,9 @@ CASES = [
     ("config-binary", ["simulate", "--config", "binary.dat"], "binary.dat: not a TOML text"),
     ("run-config-binary", ["run", "--config", "binary.dat"], "binary.dat: not a TOML text"),
     ("world-missing", ["simulate", "--world", "nowhere.toml"], "nowhere.toml: cannot read"),
+    ("world-name-mistyped", ["simulate", "--world", "ofice"],
+     "ofice: cannot read world file: No such file or directory (packaged worlds: curves, "
+     "office, paper, paper-ideal, ring, transitive)"),
     ("world-no-robots", ["simulate", "--world", "no_robots.toml"], "no [[robots]]"),
     ("config-misspelled-table", ["simulate", "--config", "slma.toml"], "slma: unknown table"),
     ("config-stray-key", ["simulate", "--config", "stray_key.toml"], "alpha: unknown"),
