@@ -21,6 +21,7 @@ in unchanged.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -94,6 +95,12 @@ def chi2_gates(max_dof: int, z: float = 2.326) -> np.ndarray:
     m = np.arange(1, max_dof + 1, dtype=float)
     a = 2.0 / (9.0 * m)
     return np.concatenate([[0.0], m * (1.0 - a + z * np.sqrt(a)) ** 3])
+
+
+def two_dof_gate(gate_chi2: float) -> float:
+    """The 2-dof chi^2 quantile at the probability of the 1-dof gate ``gate_chi2``
+    (9 -> 11.83): P(chi^2_1 <= g) = erf(sqrt(g / 2)), and chi^2_2's quantile is -2 ln(1 - p)."""
+    return -2.0 * math.log(math.erfc(math.sqrt(gate_chi2 / 2.0)))
 
 
 def nearest_compatible(beam: np.ndarray, d2: np.ndarray, gate_chi2: float) -> np.ndarray:

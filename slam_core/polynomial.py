@@ -48,6 +48,17 @@ def slope_pose_jacobian(axis: int, slope: float) -> np.ndarray:
     return np.array([0.0, 0.0, (1.0 + slope * slope) * (1.0 if axis == 0 else -1.0)])
 
 
+def taylor_shift(coefficients: np.ndarray, d: float) -> np.ndarray:
+    """Coefficients (highest degree first) of q(w) = p(w + d): the same curve about an
+    abscissa d further on."""
+    out = np.asarray(coefficients, float).copy()
+    n = len(out) - 1
+    for i in range(n):  # synthetic division (Horner) by (w - (-d)), repeated
+        for j in range(1, n - i + 1):
+            out[j] += d * out[j - 1]
+    return out
+
+
 def horner(coef: np.ndarray, w: np.ndarray) -> np.ndarray:
     """Rows of polynomials without their constant term at once:
     ``sum_j coef[j] * w ** (m - j)``, j = 0 .. m-1, with ``coef`` (m, n) broadcast against

@@ -21,7 +21,13 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from slam_core import lifecycle
-from slam_core.association import Rows, chi2_gates
+from slam_core.association import (
+    Rows,
+    chi2_gates,
+    innovation_covariance,
+    joint_nis,
+    two_dof_gate,
+)
 from slam_core.beam_model import CurveSamples, CurveShape, ShapeCache, first_echo
 from slam_core.clusters import ClusterSet
 from slam_core.config import SlamConfig
@@ -38,6 +44,7 @@ from slam_core.polynomial import (
     ray_hit,
     sample_curve,
     slope_pose_jacobian,
+    taylor_shift,
 )
 
 SYMMETRIZE_EVERY = 10
@@ -112,23 +119,6 @@ class OffsetRows:
     """(3,) d v_fit(u) / d pose."""
     G_b: np.ndarray
     """(3,) d p'_fit(u) / d pose."""
-
-
-def two_dof_gate(gate_chi2: float) -> float:
-    """The 2-dof chi^2 quantile at the probability of the 1-dof gate ``gate_chi2``
-    (9 -> 11.83): P(chi^2_1 <= g) = erf(sqrt(g / 2)), and chi^2_2's quantile is -2 ln(1 - p)."""
-    return -2.0 * math.log(math.erfc(math.sqrt(gate_chi2 / 2.0)))
-
-
-def taylor_shift(coefficients: np.ndarray, d: float) -> np.ndarray:
-    """Coefficients (highest degree first) of q(w) = p(w + d): the same curve about an
-    abscissa d further on."""
-    out = np.asarray(coefficients, float).copy()
-    n = len(out) - 1
-    for i in range(n):  # synthetic division (Horner) by (w - (-d)), repeated
-        for j in range(1, n - i + 1):
-            out[j] += d * out[j - 1]
-    return out
 
 
 def position_norm(P: np.ndarray) -> float:
@@ -1015,12 +1005,10 @@ class PolySlam:
 
     def _offset_d2(self, slot: int, rows: OffsetRows) -> float:
         """y^T S^-1 y of :meth:`_offset_rows` on landmark ``slot`` (S = H P H^T + R over
-        the pose, c0 and slope entries of the rows)."""
-        q = int(self.ekf.index(slot))
-        idx = np.array([0, 1, 2, q, q + 1])
-        H = np.column_stack([rows.H_pose, rows.H_c0, rows.H_slope])
-        S = H @ self.ekf.P[np.ix_(idx, idx)] @ H.T + rows.R
-        return float(rows.y @ np.linalg.solve(S, rows.y))
+        the pose, c0 and slope entries of the rows, as for the statistical association)."""
+        both = Rows(rows.y, rows.H_pose, rows.H_c0, np.full(2, slot), rows.R, rows.H_slope,
+                    self.ekf.per_landmark)
+        return joint_nis(rows.y, innovation_covariance(both, self.ekf.P))
 
     def _refind_candidate(self, fit: PolyFit) -> int | None:
         """Re-association after a long absence (``refind_gate_chi2 > 0``): the landmark a
@@ -1048,9 +1036,8 @@ class PolySlam:
             & (box[:, 0] <= pts[:, 0].max() + reach) & (box[:, 2] >= pts[:, 0].min() - reach)
             & (box[:, 1] <= pts[:, 1].max() + reach) & (box[:, 3] >= pts[:, 1].min() - reach))
         max_angle = 3.0 * math.sqrt(var_theta) + math.radians(cfg.refind_max_angle_deg)
-        best, best_d2 = None, cfg.refind_gate_chi2
-        if cfg.loop_slope_rows:
-            best_d2 = two_dof_gate(cfg.refind_gate_chi2)
+        best, best_d2 = None, (two_dof_gate(cfg.refind_gate_chi2) if cfg.loop_slope_rows
+                               else cfg.refind_gate_chi2)
         for slot in near.tolist():
             lo = max(fit.domain[0], lm.domain[slot, 0])
             hi = min(fit.domain[1], lm.domain[slot, 1])
@@ -1135,13 +1122,12 @@ class PolySlam:
         d = 0.5 * (lo + hi) - float(lm.xi_ref[slot])
         q = int(ekf.index(slot))
         shifted = taylor_shift(np.append(lm.shape[slot], ekf.c0[slot]), d)
+        ekf.x[q] = shifted[-1]
         if ekf.per_landmark == 2:
             T = np.array([[1.0, d], [0.0, 1.0]])
             P = ekf.P
             P[q: q + 2, :] = T @ P[q: q + 2, :]
             P[:, q: q + 2] = P[:, q: q + 2] @ T.T
-        ekf.x[q] = shifted[-1]
-        if ekf.per_landmark == 2:
             ekf.x[q + 1] = shifted[-2]
         lm.set(slot, int(lm.axis[slot]), 0.5 * (lo + hi), shifted[:-1], (lo, hi))
         lm.revision[slot] += 1
